@@ -1,0 +1,37 @@
+# The README's two commands: `make demo` and `make test`. Both set up .venv when needed.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
+SRC := pyproject.toml $(wildcard d3dmm/*.py registration/*.py training/*.py)
+
+.PHONY: demo test bench setup clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+
+# Non-editable installs go stale when sources change, so the project is installed editable.
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install -q -e .
+	$(PY) -c "import d3dmm._open3d as o; o.open3d()"
+	touch $@
+
+$(TEST_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/d3dmm synth --config configs/quick.toml --out demo_out/data --previews -j 2
+
+test: $(TEST_STAMP)
+	$(PY) -m pytest
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_synth.py --quick
+
+clean:
+	rm -rf demo_out

@@ -1,0 +1,173 @@
+"""TOML configuration: one section per stage, every key with a default in code.
+
+An unknown section or key, or a value of the wrong type, is a ``ValueError`` that
+names the file, the section and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+def read_toml(path):
+    """Parse a TOML file; a missing or malformed file is a ``ValueError`` naming it."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from exc
+
+
+@dataclass
+class ModelConfig:
+    """``[model]``: which morphable model to use."""
+
+    path: str = "builtin"  # "builtin" or a .npz / .mat / .h5 file
+    landmarks: str = ""  # eos landmark mapping TOML, needed for BFM files
+    regions: str = ""  # optional JSON region file
+    seed: int = 0  # built-in model: population seed
+    identities: int = 200  # built-in model: population size
+    spacing_mm: float = 1.8  # built-in model: vertex spacing (1.8 mm: about 6k vertices)
+    components: int = 0  # shape components kept; 0 keeps all
+
+    def validate(self, where):
+        _positive(where, "identities", self.identities, minimum=3)
+        _positive(where, "spacing_mm", self.spacing_mm)
+        if self.components < 0:
+            raise ValueError(f"{where} components: expected 0 (all) or a positive count, got {self.components}")
+
+
+DEFECT_LEVELS = ("none", "typical", "hard")
+
+
+@dataclass
+class DataConfig:
+    """``[data]``: the synthetic data set."""
+
+    identities: int = 20
+    samples_per_identity: int = 3
+    seed: int = 0
+    height: int = 480
+    width: int = 640
+    pixels_per_mm: float = 1.8
+    scale_jitter: float = 0.08  # relative spread of the per-sample scale
+    yaw_deg: float = 30.0  # poses are uniform within +- these
+    pitch_deg: float = 15.0
+    roll_deg: float = 10.0
+    depth_noise_mm: float = 0.3
+    defects: str = "typical"  # "none", "typical" (5-30% of face pixels invalid) or "hard" (30-40%)
+    detail_mm: float = 0.45  # RMS of the fine detail the model cannot express
+    previews: bool = False
+    compress: bool = False  # zip-compress sample files (smaller, slower)
+
+    def validate(self, where):
+        for key in ("identities", "samples_per_identity", "height", "width"):
+            _positive(where, key, getattr(self, key))
+        if self.height < 64 or self.width < 64:
+            raise ValueError(f"{where} height/width: expected at least 64 px, got {self.height}x{self.width}")
+        _positive(where, "pixels_per_mm", self.pixels_per_mm)
+        for key in ("scale_jitter", "yaw_deg", "pitch_deg", "roll_deg", "depth_noise_mm", "detail_mm"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
+        if self.defects not in DEFECT_LEVELS:
+            raise ValueError(f"{where} defects: expected one of {DEFECT_LEVELS}, got {self.defects!r}")
+
+
+@dataclass
+class RegistrationConfig:
+    """``[registration]``: no keys yet (the registration issue adds them)."""
+
+    def validate(self, where):
+        pass
+
+
+@dataclass
+class CascadeConfig:
+    """``[cascade]``: no keys yet (the cascade issue adds them)."""
+
+    def validate(self, where):
+        pass
+
+
+@dataclass
+class EvaluationConfig:
+    """``[evaluation]``: no keys yet (the evaluation issue adds them)."""
+
+    def validate(self, where):
+        pass
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    cascade: CascadeConfig = field(default_factory=CascadeConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+
+def _positive(where, key, value, minimum=None):
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{where} {key}: expected at least {minimum}, got {value}")
+    if not value > 0:
+        raise ValueError(f"{where} {key}: expected a positive value, got {value}")
+
+
+def _coerce(where, key, value, expected):
+    if expected is bool:
+        if isinstance(value, bool):
+            return value
+    elif expected is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif expected is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif expected is str:
+        if isinstance(value, str):
+            return value
+    raise ValueError(f"{where} {key}: expected {expected.__name__}, got {type(value).__name__} {value!r}")
+
+
+def config_from_dict(data, source="config"):
+    """Build a :class:`Config` from a parsed TOML dict, checking every section and key."""
+    config = Config()
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    for name, table in data.items():
+        if name not in sections:
+            raise ValueError(f"{source}: unknown section [{name}] (known: {', '.join(sections)})")
+        if not isinstance(table, dict):
+            raise ValueError(f"{source}: [{name}] must be a table")
+        section = getattr(config, name)
+        keys = {f.name: f for f in dataclasses.fields(section)}
+        where = f"{source}: [{name}]"
+        for key, value in table.items():
+            if key not in keys:
+                known = ", ".join(keys) or "none yet"
+                raise ValueError(f"{where} unknown key {key!r} (known: {known})")
+            expected = type(keys[key].default)
+            setattr(section, key, _coerce(where, key, value, expected))
+    for name in sections:
+        getattr(config, name).validate(f"{source}: [{name}]")
+    return config
+
+
+def load_config(path=None):
+    """Read a config file; ``None`` gives the defaults."""
+    if path is None:
+        return Config()
+    return config_from_dict(read_toml(path), source=str(path))

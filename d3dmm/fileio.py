@@ -1,0 +1,130 @@
+"""Safe, atomic file access shared by every format.
+
+Arrays are read with ``allow_pickle=False`` and checked field by field, so a bad
+file fails with a ``ValueError`` that names the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+
+@contextmanager
+def atomic_path(path, suffix=None):
+    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
+
+    Readers never see a half-written file, and a crash leaves the old file intact.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or path.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz(path, arrays, compress=False):
+    """Write a dict of arrays to ``path`` atomically (no pickled objects)."""
+    for name, value in arrays.items():
+        if np.asarray(value).dtype == object:
+            raise ValueError(f"{path}: field {name!r} has dtype object, which cannot be stored without pickle")
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with atomic_path(path, suffix=".npz") as tmp:
+        with zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf:
+            for name, value in arrays.items():
+                # A fixed timestamp (np.savez stamps the current time) keeps files byte-identical.
+                info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = method
+                with zf.open(info, "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
+
+
+def write_json(path, obj):
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    with atomic_path(path, suffix=".json") as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def write_text(path, text):
+    """Write text to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+class NpzReader:
+    """Checked access to the fields of one ``.npz`` file, read fully on open.
+
+    Parameters
+    ----------
+    path : str or Path
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ValueError(f"{self.path}: no such file")
+        try:
+            with np.load(self.path, allow_pickle=False) as data:
+                self.arrays = {name: data[name] for name in data.files}
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+            raise ValueError(f"{self.path}: not a readable .npz file ({exc})") from exc
+
+    def __contains__(self, name):
+        return name in self.arrays
+
+    def get(self, name, *, kind=None, shape=None, finite=False, optional=False):
+        """Return field ``name`` after checking it.
+
+        Parameters
+        ----------
+        kind : str, optional
+            Allowed numpy dtype kinds, e.g. ``"f"``, ``"iu"``, ``"b"``, ``"U"``.
+        shape : tuple, optional
+            Expected shape; ``None`` entries match any length.
+        finite : bool
+            Require every value to be finite (NaN allowed nowhere).
+        optional : bool
+            Return ``None`` when the field is absent instead of raising.
+        """
+        if name not in self.arrays:
+            if optional:
+                return None
+            raise ValueError(f"{self.path}: missing field {name!r}")
+        value = self.arrays[name]
+        if kind is not None and value.dtype.kind not in kind:
+            raise ValueError(f"{self.path}: field {name!r} has dtype {value.dtype}, expected kind {kind!r}")
+        if shape is not None and not shape_matches(value.shape, shape):
+            raise ValueError(f"{self.path}: field {name!r} has shape {value.shape}, expected {format_shape(shape)}")
+        if finite and value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+            raise ValueError(f"{self.path}: field {name!r} has non-finite values")
+        return value
+
+    def json(self, name, optional=False):
+        """Return a JSON object stored as a 0-d string field."""
+        value = self.get(name, kind="U", shape=(), optional=optional)
+        if value is None:
+            return None
+        try:
+            return json.loads(str(value))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{self.path}: field {name!r} is not valid JSON ({exc})") from exc
+
+
+def shape_matches(actual, expected):
+    return len(actual) == len(expected) and all(e is None or a == e for a, e in zip(actual, expected))
+
+
+def format_shape(shape):
+    return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"

@@ -1,0 +1,17 @@
+"""The iBUG / Multi-PIE 68-point markup: index groups (0-based)."""
+
+N_LANDMARKS = 68
+
+JAW = tuple(range(0, 17))
+RIGHT_BROW = tuple(range(17, 22))  # the subject's right, image left in a frontal view
+LEFT_BROW = tuple(range(22, 27))
+NOSE_BRIDGE = tuple(range(27, 31))
+NOSE_TIP = 30
+NOSTRILS = tuple(range(31, 36))
+RIGHT_EYE = tuple(range(36, 42))
+LEFT_EYE = tuple(range(42, 48))
+OUTER_LIPS = tuple(range(48, 60))
+INNER_LIPS = tuple(range(60, 68))
+MOUTH = OUTER_LIPS + INNER_LIPS
+BROWS = RIGHT_BROW + LEFT_BROW
+EYES = RIGHT_EYE + LEFT_EYE

@@ -1,0 +1,196 @@
+"""Headless rendering with open3d's ``RaycastingScene``.
+
+One orthographic ray per pixel centre (pixel ``(row i, column j)`` is the image
+point ``x = j, y = i``, camera point ``(x / ppm, y / ppm)``) along +z, so the image,
+the depth, the 3D points, the triangle ids and the barycentrics are in full pixel
+correspondence, as in FRGC's range and colour images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._open3d import open3d
+
+# Casting from well in front of the surface keeps hits exact; coordinates are
+# shifted near zero first because open3d works in float32.
+_RAY_MARGIN_MM = 10.0
+
+
+@dataclass(frozen=True)
+class Light:
+    """Lambertian lighting: ambient plus one directional light.
+
+    Attributes
+    ----------
+    direction : (3,) float
+        Unit vector from the surface toward the light, camera frame
+        (a light beside the camera is ``(0, 0, -1)``).
+    ambient, diffuse : float
+    """
+
+    direction: tuple = (0.0, 0.0, -1.0)
+    ambient: float = 0.35
+    diffuse: float = 0.65
+
+
+@dataclass(frozen=True, eq=False)
+class Rendering:
+    """What one render gives, all (H, W) arrays in pixel correspondence.
+
+    Attributes
+    ----------
+    image : (H, W, 3) float in [0, 1], or None
+        Shaded RGB; 0 where no surface.
+    depth : (H, W) float, millimetres
+        Camera-frame z, NaN where no surface.
+    mask : (H, W) bool
+        Surface hit.
+    points : (H, W, 3) float, millimetres, camera frame; NaN where no surface
+    triangle_ids : (H, W) int, -1 where no surface
+    barycentrics : (H, W, 3) float
+        Weights of the triangle's three vertices.
+    normals : (H, W, 3) float
+        Interpolated unit vertex normals, camera frame, facing the camera.
+    """
+
+    image: np.ndarray | None
+    depth: np.ndarray
+    mask: np.ndarray
+    points: np.ndarray
+    triangle_ids: np.ndarray
+    barycentrics: np.ndarray
+    normals: np.ndarray
+
+
+def vertex_normals(vertices, triangles):
+    """Area-weighted unit vertex normals, ``(n, 3)``, by the right-hand rule."""
+    v = np.asarray(vertices, dtype=float)
+    t = np.asarray(triangles)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, t[:, k], face)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return out / np.where(norm > 0, norm, 1.0)
+
+
+class MeshRenderer:
+    """A triangle mesh in an orthographic camera, ready to cast rays.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, millimetres, camera frame
+    triangles : (m, 3) int
+    """
+
+    def __init__(self, vertices, triangles):
+        o3d = open3d()
+        self.vertices = np.asarray(vertices, dtype=float)
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or not np.all(np.isfinite(self.vertices)):
+            raise ValueError(f"vertices: expected finite shape (n, 3), got {self.vertices.shape}")
+        self.offset = np.array([*self.vertices[:, :2].mean(axis=0), self.vertices[:, 2].min() - _RAY_MARGIN_MM])
+        local = (self.vertices - self.offset).astype(np.float32)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(local), o3d.core.Tensor(self.triangles.astype(np.uint32)))
+        self._normals = None
+
+    @property
+    def normals(self):
+        """(n, 3) float: unit vertex normals."""
+        if self._normals is None:
+            self._normals = vertex_normals(self.vertices, self.triangles)
+        return self._normals
+
+    def _cast(self, xy_mm):
+        o3d = open3d()
+        rays = np.zeros(xy_mm.shape[:-1] + (6,), dtype=np.float32)
+        rays[..., 0] = xy_mm[..., 0] - self.offset[0]
+        rays[..., 1] = xy_mm[..., 1] - self.offset[1]
+        rays[..., 5] = 1.0
+        hits = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t = hits["t_hit"].numpy().astype(float)
+        ids = hits["primitive_ids"].numpy().astype(np.int64)
+        uv = hits["primitive_uvs"].numpy().astype(float)
+        hit = np.isfinite(t)
+        ids[~hit] = -1
+        return t + self.offset[2], hit, ids, uv
+
+    def render(self, height, width, pixels_per_mm, albedo=None, light=None, shade=True):
+        """Render an ``height`` x ``width`` image.
+
+        Parameters
+        ----------
+        height, width : int, pixels
+        pixels_per_mm : float
+        albedo : (n, 3) float in [0, 1], optional
+            Per-vertex RGB; grey when omitted.
+        light : Light, optional
+        shade : bool
+            Compute the shaded image (``False`` leaves ``image`` as None).
+
+        Returns
+        -------
+        Rendering
+        """
+        if height < 1 or width < 1:
+            raise ValueError(f"image size: expected positive height and width, got {height}x{width}")
+        if not pixels_per_mm > 0:
+            raise ValueError(f"pixels_per_mm: expected a positive value, got {pixels_per_mm}")
+        size = height * width
+        depth = np.full(size, np.nan)
+        ids = np.full(size, -1, dtype=np.int64)
+        bary = np.zeros((size, 3))
+        normals = np.zeros((size, 3))
+        image = np.zeros((size, 3)) if shade else None
+        # Only pixels inside the mesh's bounding box can be hit: cast those, then
+        # compute every attribute for the hit pixels alone.
+        lo = np.floor(self.vertices[:, :2].min(axis=0) * pixels_per_mm).astype(int)
+        hi = np.ceil(self.vertices[:, :2].max(axis=0) * pixels_per_mm).astype(int)
+        c0, r0 = max(lo[0], 0), max(lo[1], 0)
+        c1, r1 = min(hi[0], width - 1), min(hi[1], height - 1)
+        if c1 >= c0 and r1 >= r0:
+            ys, xs = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+            xy = np.stack([xs.ravel(), ys.ravel()], axis=-1) / pixels_per_mm
+            t, hit, tri_id, uv = self._cast(xy)
+            flat = (ys.ravel() * width + xs.ravel())[hit]
+            w = np.column_stack([1.0 - uv[hit, 0] - uv[hit, 1], uv[hit, 0], uv[hit, 1]])
+            tri = self.triangles[tri_id[hit]]
+            n = np.einsum("pk,pkc->pc", w, self.normals[tri])
+            # A mesh wound the other way still shades correctly: normals face the camera.
+            n *= np.where(n[:, 2:3] > 0, -1.0, 1.0)
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            depth[flat] = t[hit]
+            ids[flat] = tri_id[hit]
+            bary[flat] = w
+            normals[flat] = n
+            if shade:
+                colour = 0.7 if albedo is None else np.einsum("pk,pkc->pc", w, np.asarray(albedo, dtype=float)[tri])
+                light = light or Light()
+                direction = np.asarray(light.direction, dtype=float)
+                direction = direction / np.linalg.norm(direction)
+                lambert = np.clip(n @ direction, 0.0, None)
+                image[flat] = np.clip(colour * (light.ambient + light.diffuse * lambert)[:, None], 0.0, 1.0)
+        points = np.full((size, 3), np.nan)
+        hit_px = np.flatnonzero(ids >= 0)
+        points[hit_px, 0] = (hit_px % width) / pixels_per_mm
+        points[hit_px, 1] = (hit_px // width) / pixels_per_mm
+        points[hit_px, 2] = depth[hit_px]
+        shape2, shape3 = (height, width), (height, width, 3)
+        return Rendering(
+            None if image is None else image.reshape(shape3), depth.reshape(shape2), (ids >= 0).reshape(shape2),
+            points.reshape(shape3), ids.reshape(shape2), bary.reshape(shape3), normals.reshape(shape3),
+        )
+
+    def visible(self, tolerance_mm=0.5):
+        """Which vertices the camera sees: the first hit along their ray is at them.
+
+        Returns
+        -------
+        (n,) bool
+        """
+        depth, hit, _, _ = self._cast(self.vertices[:, :2])
+        return hit & (depth >= self.vertices[:, 2] - tolerance_mm) & (self.normals[:, 2] < 0)

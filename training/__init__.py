@@ -1,0 +1,1 @@
+"""What learns or generates: synthetic data, augmentation, detector and cascade learning, evaluation."""

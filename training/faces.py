@@ -1,0 +1,126 @@
+"""Test identities: faces near, but not inside, a model's span.
+
+With the built-in model, faces come from the procedural generator the model was
+built from, under seeds the model never saw; with any other model they are drawn
+from its prior. Either way fine detail that PCA cannot express (a band-limited
+relief along the normals) is added, so the best model fit loses some detail, as in
+the paper's Figure 4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from d3dmm import procedural
+from d3dmm.builtin import identity_rng
+from d3dmm.landmarks import BROWS, EYES, MOUTH, NOSTRILS
+from d3dmm.render import vertex_normals
+
+IDENTITY_STREAM = 1
+DETAIL_FREQUENCIES = 48
+DETAIL_WAVELENGTH_MM = (6.0, 20.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Identity:
+    """One test face.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float, millimetres, model frame (rigidly aligned to the mean)
+    albedo : (n, 3) float in [0, 1]
+    floor_rms_mm : float
+        RMS distance of the vertices from their best model fit (least squares).
+    """
+
+    vertices: np.ndarray
+    albedo: np.ndarray
+    floor_rms_mm: float
+
+
+def _kabsch(source, target):
+    """Rigidly move ``source`` (n, 3) onto ``target`` (n, 3) (rotation and translation)."""
+    sc, tc = source.mean(axis=0), target.mean(axis=0)
+    u, _, vt = np.linalg.svd((source - sc).T @ (target - tc))
+    d = np.sign(np.linalg.det(u @ vt))
+    return (source - sc) @ (u @ np.diag([1.0, 1.0, d]) @ vt) + tc
+
+
+def detail_relief(points, rng, rms_mm):
+    """A band-limited random relief over ``points`` (n, 3) (x, y used), RMS ``rms_mm``; ``(n,)`` mm."""
+    if rms_mm <= 0:
+        return np.zeros(len(points))
+    wavelength = rng.uniform(*DETAIL_WAVELENGTH_MM, DETAIL_FREQUENCIES)
+    theta = rng.uniform(0, 2 * np.pi, DETAIL_FREQUENCIES)
+    k = (2 * np.pi / wavelength)[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    relief = np.cos(points[:, :2] @ k.T + rng.uniform(0, 2 * np.pi, DETAIL_FREQUENCIES)).sum(axis=1)
+    return relief * (rms_mm / max(relief.std(), 1e-12))
+
+
+def landmark_albedo(model, rng):
+    """An albedo for a model without one: skin with darker brows, eyes, nostrils and lips."""
+    skin = np.array([0.78, 0.58, 0.47]) + rng.normal() * np.array([0.07, 0.06, 0.05])
+    albedo = np.tile(skin, (model.n_vertices, 1))
+    for group, radius, factor in ((BROWS, 5.0, 0.45), (EYES, 4.0, 0.5), (NOSTRILS, 3.0, 0.5), (MOUTH, 4.0, 0.75)):
+        ids = model.landmark_ids[list(group)]
+        near = model.vertices_near(model.mean[ids[ids >= 0]], radius)
+        albedo[near] *= factor
+    return np.clip(albedo, 0, 1)
+
+
+class IdentitySource:
+    """Makes the test identities of one data set.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    seed : int
+        The data set's seed.
+    detail_mm : float
+        RMS of the out-of-span detail.
+    """
+
+    def __init__(self, model, seed, detail_mm):
+        self.model = model
+        self.seed = seed
+        self.detail_mm = detail_mm
+        self._template = None
+        self._cache = {}
+
+    @property
+    def procedural(self):
+        return self.model.metadata.get("source") == "builtin"
+
+    def template(self):
+        if self._template is None:
+            self._template = procedural.make_template(self.model.metadata["spacing_mm"])
+            if len(self._template.uv) != self.model.n_vertices:
+                raise ValueError("model: its metadata says built-in, but its vertex count differs from the template's")
+        return self._template
+
+    def identity(self, index):
+        """The ``index``-th identity, deterministic in (seed, index)."""
+        if index not in self._cache:
+            # Consecutive samples share identities; keep the last few.
+            if len(self._cache) >= 4:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[index] = self._make(index)
+        return self._cache[index]
+
+    def _make(self, index):
+        rng = identity_rng(self.seed, index, stream=IDENTITY_STREAM)
+        model = self.model
+        if self.procedural:
+            params = procedural.draw_parameters(rng)
+            shape = _kabsch(procedural.face_shape(self.template(), params), model.mean)
+            albedo = procedural.face_albedo(self.template(), params)
+        else:
+            shape = model.instance(model.sample_alpha(rng))
+            albedo = model.albedo(model.sample_beta(rng)) if model.albedo_mean is not None else landmark_albedo(model, rng)
+        normals = vertex_normals(shape, model.triangles)
+        shape = shape + detail_relief(model.mean, rng, self.detail_mm)[:, None] * normals
+        fit = model.instance(model.project_shape(shape))
+        floor = float(np.sqrt(np.mean(np.sum((shape - fit) ** 2, axis=1))))
+        return Identity(vertices=shape, albedo=albedo, floor_rms_mm=floor)

@@ -1,0 +1,264 @@
+"""Synthetic depth/image data sets: ``d3dmm synth``.
+
+A data set directory holds ``manifest.json``, ``model.npz`` (the model the faces
+were drawn for), ``samples/NNNNNN.npz`` (the sample schema of ``d3dmm.sample``) and,
+on request, ``previews/NNNNNN.png``. Sample ``i`` shows identity
+``i // samples_per_identity``; its randomness comes from its own seed, derived from
+(data-set seed, sample index), so the files are byte-identical whatever ``-j`` is,
+and a rerun keeps what is already written (resume after a kill).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from d3dmm.fileio import write_json
+from d3dmm.model_io import load_model_npz, save_model_npz
+from d3dmm.pose import WeakPerspectivePose
+from d3dmm.render import MeshRenderer
+from d3dmm.sample import Sample, save_sample
+
+from .defects import add_depth_noise, defect_mask
+from .faces import IdentitySource
+from .scene import clutter, compose, random_light
+
+DATASET_FORMAT_VERSION = 1
+SAMPLE_STREAM = 2
+DEPTH_OFFSET_MM = 1000.0
+
+
+def sample_rng(seed, index):
+    return np.random.default_rng(np.random.SeedSequence([int(seed), SAMPLE_STREAM, int(index)]))
+
+
+def identity_name(index):
+    return f"id{index:05d}"
+
+
+def make_sample(model, identities, data, index):
+    """Generate sample ``index`` of a data set.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    identities : IdentitySource
+    data : DataConfig
+    index : int
+
+    Returns
+    -------
+    Sample
+    """
+    rng = sample_rng(data.seed, index)
+    identity_index = index // data.samples_per_identity
+    face = identities.identity(identity_index)
+    h, w = data.height, data.width
+    ppm = data.pixels_per_mm * (1.0 + data.scale_jitter * rng.uniform(-1, 1))
+    pose = WeakPerspectivePose.from_euler(
+        ppm,
+        yaw=rng.uniform(-data.yaw_deg, data.yaw_deg),
+        pitch=rng.uniform(-data.pitch_deg, data.pitch_deg),
+        roll=rng.uniform(-data.roll_deg, data.roll_deg),
+        tx=w / 2 + rng.uniform(-0.06, 0.06) * w,
+        ty=h / 2 + rng.uniform(-0.06, 0.06) * h,
+        depth_offset=DEPTH_OFFSET_MM + rng.uniform(-50, 50),
+    )
+    camera_vertices = pose.to_camera(face.vertices, ppm)
+    renderer = MeshRenderer(camera_vertices, model.triangles)
+    rendering = renderer.render(h, w, ppm, albedo=face.albedo, light=random_light(rng))
+    face_pixels = int(rendering.mask.sum())
+    if face_pixels == 0:
+        raise ValueError(f"sample {index}: the face falls outside the {w}x{h} image")
+    image = compose(rendering.image, rendering.mask, clutter(h, w, rng), rng)
+    drop = defect_mask(model, rendering, rng, data.defects)
+    valid = rendering.mask & ~drop
+    depth = add_depth_noise(rendering.depth, valid, rng, data.depth_noise_mm)
+    points = rendering.points.astype(np.float32)
+    points[..., 2] = depth
+    points[~valid] = np.nan
+    visible_vertices = renderer.visible()
+    landmarks = np.full((68, 2), np.nan)
+    defined = model.defined_landmarks
+    landmarks[defined] = pose.project(face.vertices[model.landmark_ids[defined]])
+    visible = np.zeros(68, dtype=bool)
+    visible[defined] = visible_vertices[model.landmark_ids[defined]]
+    invalid_fraction = float((rendering.mask & ~valid).sum() / face_pixels)
+    return Sample(
+        image=image,
+        points=points,
+        landmarks=landmarks.astype(np.float32),
+        landmarks_visible=visible,
+        identity=identity_name(identity_index),
+        pixels_per_mm=ppm,
+        depth_complete=rendering.depth.astype(np.float32),
+        pose=pose.full_vector,
+        alpha=model.project_shape(face.vertices),
+        vertices=camera_vertices,
+        meta={
+            "index": index,
+            "identity_index": identity_index,
+            "invalid_fraction": invalid_fraction,
+            "face_pixels": face_pixels,
+            "floor_rms_mm": face.floor_rms_mm,
+            "yaw_pitch_roll_deg": list(pose.euler),
+        },
+    )
+
+
+_WORKER_MODELS = {}
+
+
+def _worker_model(path):
+    # Each worker process reads the model once instead of receiving it per task.
+    key = str(path)
+    if key not in _WORKER_MODELS:
+        _WORKER_MODELS.clear()
+        _WORKER_MODELS[key] = load_model_npz(path)
+    return _WORKER_MODELS[key]
+
+
+def _sample_path(out, index):
+    return Path(out) / "samples" / f"{index:06d}.npz"
+
+
+def _read_meta(path):
+    with np.load(path, allow_pickle=False) as data:
+        return json.loads(str(data["meta"]))
+
+
+def _generate(out, model_path, data_dict, indices, previews):
+    from d3dmm.config import DataConfig
+
+    from threadpoolctl import threadpool_limits
+
+    data = DataConfig(**data_dict)
+    model = _worker_model(model_path)
+    # One BLAS thread everywhere: a matrix product's bits must not depend on -j.
+    with threadpool_limits(limits=1):
+        return _generate_chunk(out, model, data, indices, previews)
+
+
+def _generate_chunk(out, model, data, indices, previews):
+    identities = IdentitySource(model, data.seed, data.detail_mm)
+    results = []
+    for index in indices:
+        path = _sample_path(out, index)
+        try:
+            if path.is_file():
+                meta = _read_meta(path)
+            else:
+                sample = make_sample(model, identities, data, index)
+                save_sample(sample, path, compress=data.compress)
+                meta = sample.meta
+                if previews:
+                    write_preview(sample, Path(out) / "previews" / f"{index:06d}.png")
+            results.append({"index": index, "ok": True, "meta": meta})
+        except Exception as exc:  # one bad sample must not stop the batch
+            results.append({"index": index, "ok": False, "error": f"{type(exc).__name__}: {exc}"})
+    return results
+
+
+def write_preview(sample, path):
+    """A PNG of the image with its landmarks beside the depth (grey, black = invalid)."""
+    import cv2
+
+    from d3dmm.fileio import atomic_path
+
+    image = sample.image if sample.image.ndim == 3 else np.repeat(sample.image[..., None], 3, axis=2)
+    image = np.ascontiguousarray(image[..., ::-1])
+    for (x, y), vis in zip(sample.landmarks, sample.landmarks_visible):
+        if np.isfinite(x):
+            cv2.circle(image, (int(round(x)), int(round(y))), 2, (0, 255, 0) if vis else (0, 0, 255), -1)
+    depth = sample.depth
+    valid = np.isfinite(depth)
+    grey = np.zeros(depth.shape, np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [1, 99])
+        grey[valid] = np.clip(255 - (depth[valid] - lo) / max(hi - lo, 1e-6) * 215, 40, 255).astype(np.uint8)
+    panel = np.concatenate([image, np.repeat(grey[..., None], 3, axis=2)], axis=1)
+    with atomic_path(path, suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), panel)
+
+
+def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="builtin", progress=True):
+    """Write a synthetic data set.
+
+    Parameters
+    ----------
+    config : Config
+        ``config.data`` sets the data set; ``config.model`` the model when ``model`` is None.
+    out : str or Path
+        Output directory (created; existing samples are kept).
+    n_jobs : int
+        joblib worker processes.
+    previews : bool, optional
+        Overrides ``config.data.previews``.
+    model : MorphableModel, optional
+    model_source : str
+        How the model was given, recorded in the manifest.
+
+    Returns
+    -------
+    dict
+        The manifest.
+    """
+    from joblib import Parallel, delayed
+    from tqdm import tqdm
+
+    from .modelspec import model_from_config
+
+    out = Path(out)
+    data = config.data
+    previews = data.previews if previews is None else previews
+    manifest_path = out / "manifest.json"
+    n_samples = data.identities * data.samples_per_identity
+    data_dict = asdict(data)
+    if manifest_path.is_file():
+        old = json.loads(manifest_path.read_text())
+        if old.get("data") != data_dict:
+            raise ValueError(f"{manifest_path}: this directory holds a data set made with other [data] settings; "
+                             "use a new --out directory")
+    if model is None:
+        model, model_source = model_from_config(config.model)
+    model_path = out / "model.npz"
+    if not model_path.is_file():
+        save_model_npz(model, model_path)
+    start = time.perf_counter()
+    chunk = max(1, min(8, n_samples // (4 * max(n_jobs, 1)) or 1))
+    chunks = [list(range(i, min(i + chunk, n_samples))) for i in range(0, n_samples, chunk)]
+    results = []
+    jobs = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
+        delayed(_generate)(str(out), str(model_path), data_dict, c, previews) for c in chunks
+    )
+    with tqdm(total=n_samples, desc="synth", unit="sample", disable=not progress) as bar:
+        for part in jobs:
+            results.extend(part)
+            bar.update(len(part))
+    elapsed = time.perf_counter() - start
+    results.sort(key=lambda r: r["index"])
+    ok = [r for r in results if r["ok"]]
+    manifest = {
+        "format": "d3dmm-dataset",
+        "format_version": DATASET_FORMAT_VERSION,
+        "data": data_dict,
+        "model": {"file": "model.npz", "source": model_source, "metadata": model.metadata,
+                  "n_vertices": model.n_vertices, "n_components": model.n_components},
+        "n_samples": n_samples,
+        "n_identities": data.identities,
+        "samples": [
+            {"file": f"samples/{r['index']:06d}.npz", "identity": identity_name(r["meta"]["identity_index"]),
+             "invalid_fraction": r["meta"]["invalid_fraction"], "floor_rms_mm": r["meta"]["floor_rms_mm"]}
+            for r in ok
+        ],
+        "failures": [{"index": r["index"], "error": r["error"]} for r in results if not r["ok"]],
+        "invalid_fraction_mean": float(np.mean([r["meta"]["invalid_fraction"] for r in ok])) if ok else None,
+        "model_floor_rms_mm": float(np.mean([r["meta"]["floor_rms_mm"] for r in ok])) if ok else None,
+        "seconds": elapsed,
+    }
+    write_json(manifest_path, manifest)
+    return manifest
