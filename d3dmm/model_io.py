@@ -235,12 +235,13 @@ def load_bfm2009(path, landmarks, regions=None):
         In millimetres, model frame; variances = ``(shapeEV / 1000)^2``.
     """
     from scipy.io import loadmat
+    from scipy.io.matlab import MatReadError
 
     try:
         mat = loadmat(str(path))
     except NotImplementedError as exc:  # MATLAB v7.3 files are HDF5
         raise ValueError(f"{path}: MATLAB v7.3 file; save it as -v7 or convert it to the d3dmm .npz format") from exc
-    except (OSError, ValueError, TypeError) as exc:
+    except (OSError, ValueError, TypeError, MatReadError) as exc:
         raise ValueError(f"{path}: not a readable .mat file ({exc})") from exc
     fields = {}
     for name in ("shapeMU", "shapePC", "shapeEV", "tl"):

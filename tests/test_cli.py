@@ -1,0 +1,48 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from d3dmm import __version__
+from d3dmm.cli import main
+
+
+def test_version():
+    out = subprocess.run([sys.executable, "-m", "d3dmm", "--version"], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == f"d3dmm {__version__}"
+
+
+@pytest.mark.parametrize("command", ["synth", "model"])
+def test_subcommand_help(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([command, "--help"])
+    assert info.value.code == 0
+    assert f"usage: d3dmm {command}" in capsys.readouterr().out
+
+
+def test_synth_command(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("[model]\nidentities = 10\nspacing_mm = 4.0\n[data]\nheight = 120\nwidth = 160\npixels_per_mm = 0.5\n")
+    code = main(["synth", "--config", str(config), "--out", str(tmp_path / "ds"), "--identities", "2",
+                 "--samples-per-identity", "1", "--previews"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["n_samples"] == 2 and summary["failures"] == 0
+    assert len(list((tmp_path / "ds" / "previews").glob("*.png"))) == 2
+
+
+def test_bad_config_is_a_clear_error(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("[data]\nidentitis = 2\n")
+    assert main(["synth", "--config", str(config), "--out", str(tmp_path / "ds")]) == 2
+    assert "unknown key 'identitis'" in capsys.readouterr().err
+
+
+def test_model_export(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("[model]\nidentities = 10\nspacing_mm = 4.0\n")
+    assert main(["model", "--config", str(config), "--out", str(tmp_path / "m.npz")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["landmarks_defined"] == 68 and info["n_components"] <= 9
+    assert main(["model", "--model", str(tmp_path / "m.npz")]) == 0

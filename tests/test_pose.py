@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from d3dmm.pose import WeakPerspectivePose
+from d3dmm.rotation import euler_to_rotvec, rotvec_to_euler
+
+
+def test_euler_round_trip():
+    for yaw, pitch, roll in [(0, 0, 0), (30, -15, 10), (-25, 12, -8)]:
+        got = rotvec_to_euler(euler_to_rotvec(yaw, pitch, roll))
+        np.testing.assert_allclose(got, (yaw, pitch, roll), atol=1e-9)
+
+
+def test_vector_round_trip_and_projection():
+    pose = WeakPerspectivePose.from_euler(1.8, 20, -5, 3, tx=300, ty=200, depth_offset=1000)
+    again = WeakPerspectivePose.from_vector(pose.full_vector)
+    np.testing.assert_allclose(again.full_vector, pose.full_vector)
+    assert pose.vector.shape == (6,) and pose.full_vector.shape == (7,)
+    v = np.random.default_rng(0).normal(size=(10, 3)) * 50
+    cam = pose.to_camera(v, pixels_per_mm=1.8)
+    # The camera point seen through the orthographic camera is the weak-perspective projection.
+    np.testing.assert_allclose(cam[:, :2] * 1.8, pose.project(v), atol=1e-9)
+    # Same scale as the camera: the posed shape is rigid (distances preserved).
+    d0 = np.linalg.norm(v[0] - v[1])
+    assert abs(np.linalg.norm(cam[0] - cam[1]) - d0) < 1e-9
+
+
+def test_identity_rotation_is_frontal():
+    pose = WeakPerspectivePose.from_euler(2.0, 0, 0, 0)
+    np.testing.assert_allclose(pose.rotation, np.eye(3), atol=1e-12)
+
+
+def test_bad_pose_values():
+    with pytest.raises(ValueError, match="pose vector: expected 6 or 7 values, got 5"):
+        WeakPerspectivePose.from_vector(np.zeros(5))
+    with pytest.raises(ValueError, match="positive px/mm"):
+        WeakPerspectivePose.from_euler(0.0, 0, 0, 0)
+    with pytest.raises(ValueError, match="non-finite"):
+        WeakPerspectivePose(np.nan)

@@ -1,0 +1,87 @@
+import numpy as np
+import trimesh
+
+from d3dmm.pose import WeakPerspectivePose
+from d3dmm.render import Light, MeshRenderer
+
+
+def test_sphere_depth_matches_analytic():
+    radius, centre = 50.0, np.array([60.0, 50.0, 1000.0])
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    ppm = 2.0
+    r = MeshRenderer(sphere.vertices + centre, sphere.faces).render(200, 240, ppm)
+    ys, xs = np.mgrid[0:200, 0:240]
+    dx, dy = xs / ppm - centre[0], ys / ppm - centre[1]
+    inside = dx**2 + dy**2 < (0.9 * radius) ** 2
+    truth = centre[2] - np.sqrt(radius**2 - dx[inside] ** 2 - dy[inside] ** 2)
+    assert r.mask[inside].all()
+    assert np.abs(r.depth[inside] - truth).max() < 0.05
+    # Points are the pixel rays' hits: x, y from the pixel grid, z the depth.
+    np.testing.assert_allclose(r.points[inside][:, 0], xs[inside] / ppm)
+    np.testing.assert_allclose(r.points[inside][:, 2], r.depth[inside])
+    outside = dx**2 + dy**2 > (1.01 * radius) ** 2
+    assert not r.mask[outside].any() and np.isnan(r.depth[outside]).all()
+
+
+def test_barycentrics_reconstruct_hit_points():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    v = sphere.vertices + [40, 40, 500]
+    r = MeshRenderer(v, sphere.faces).render(160, 160, 2.0)
+    m = r.mask
+    tri = sphere.faces[r.triangle_ids[m]]
+    recon = np.einsum("pk,pkc->pc", r.barycentrics[m], v[tri])
+    assert np.abs(recon - r.points[m]).max() < 1e-3
+
+
+def test_landmarks_land_on_rendered_landmark_pixels(default_model):
+    m = default_model
+    ppm = 1.8
+    pose = WeakPerspectivePose.from_euler(ppm, 15, -8, 4, tx=320, ty=240, depth_offset=1000)
+    shape = m.instance(m.sample_alpha(np.random.default_rng(7)))
+    renderer = MeshRenderer(pose.to_camera(shape, ppm), m.triangles)
+    r = renderer.render(480, 640, ppm)
+    visible = renderer.visible()
+    projected = pose.project(shape[m.landmark_ids])
+    rows, cols = np.nonzero(r.mask)
+    tri_of_pixel = r.triangle_ids[rows, cols]
+    errors = []
+    for k, vid in enumerate(m.landmark_ids):
+        if not visible[vid]:
+            continue
+        # Recover where the renderer put the vertex: within one triangle, pixel = sum_k w_k P_k,
+        # so the triangle's corners P (3, 2) follow by least squares from its pixels.
+        best = None
+        for t in np.flatnonzero((m.triangles == vid).any(axis=1)):
+            sel = tri_of_pixel == t
+            if sel.sum() >= 3 and (best is None or sel.sum() > best[1].sum()):
+                best = (t, sel)
+        if best is None:
+            continue
+        t, sel = best
+        w = r.barycentrics[rows[sel], cols[sel]]
+        corners, *_ = np.linalg.lstsq(w, np.column_stack([cols[sel], rows[sel]]).astype(float), rcond=None)
+        rendered = corners[list(m.triangles[t]).index(vid)]
+        errors.append(np.hypot(*(rendered - projected[k])))
+    assert len(errors) >= 40
+    assert max(errors) < 0.5
+
+
+def test_visibility_hides_far_side():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    v = sphere.vertices + [40, 40, 500]
+    vis = MeshRenderer(v, sphere.faces).visible()
+    front = sphere.vertices[:, 2] < -5
+    back = sphere.vertices[:, 2] > 5
+    assert vis[front].all() and not vis[back].any()
+
+
+def test_lambertian_shading():
+    # A plane facing the camera, lit head-on then at 60 degrees.
+    v = np.array([[0, 0, 100], [100, 0, 100], [0, 100, 100], [100, 100, 100]], float)
+    t = np.array([[0, 2, 1], [1, 2, 3]])
+    r = MeshRenderer(v, t)
+    albedo = np.full((4, 3), 0.8)
+    head_on = r.render(50, 50, 0.4, albedo=albedo, light=Light((0, 0, -1), ambient=0.2, diffuse=0.8)).image
+    slanted = r.render(50, 50, 0.4, albedo=albedo, light=Light((np.sin(np.pi / 3), 0, -0.5), ambient=0.2, diffuse=0.8)).image
+    np.testing.assert_allclose(head_on[20, 20], 0.8 * (0.2 + 0.8), atol=1e-6)
+    np.testing.assert_allclose(slanted[20, 20], 0.8 * (0.2 + 0.8 * 0.5), atol=1e-6)
