@@ -36,9 +36,20 @@ def random_light(rng):
 
 def compose(face, mask, background, rng, noise_grey=(1.0, 4.0)):
     """The face over the background, slightly blurred, with sensor noise; ``(H, W, 3)`` uint8."""
-    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 0.7)[..., None]
-    image = soft * face.astype(np.float32) + (1 - soft) * background.astype(np.float32)
-    image = cv2.GaussianBlur(image, (0, 0), 0.6)
-    noise = rng.standard_normal(image.shape, dtype=np.float32) * np.float32(rng.uniform(*noise_grey))
-    image = image * np.float32(255.0) + noise
+    image = background.astype(np.float32)
+    rows, cols = np.nonzero(mask)
+    if len(rows):
+        # Blend inside the face's bounding box only (plus the soft edge's reach).
+        r0, r1 = max(rows.min() - 3, 0), rows.max() + 4
+        c0, c1 = max(cols.min() - 3, 0), cols.max() + 4
+        soft = cv2.GaussianBlur(mask[r0:r1, c0:c1].astype(np.float32), (0, 0), 0.7)[..., None]
+        box = image[r0:r1, c0:c1]
+        image[r0:r1, c0:c1] = box + soft * (face[r0:r1, c0:c1].astype(np.float32) - box)
+    image = cv2.GaussianBlur(image, (0, 0), 0.6) * np.float32(255.0)
+    # OpenCV's generator is several times faster than numpy's for a full image of
+    # noise; seeding it from the sample's generator keeps the output deterministic.
+    cv2.setRNGSeed(int(rng.integers(2**31)))
+    noise = np.empty(image.shape, np.float32)
+    cv2.randn(noise, 0.0, float(rng.uniform(*noise_grey)))
+    image += noise
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
