@@ -339,3 +339,20 @@ def test_config_defaults_and_int_as_float(tmp_path):
     assert c.data.yaw_deg == 20.0 and isinstance(c.data.yaw_deg, float)
     assert c.data.identities == 4 and c.data.samples_per_identity == 3
     assert load_config(None).model.path == "builtin"
+
+
+# --- meshes ----------------------------------------------------------------
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj"])
+def test_mesh_export_keeps_vertex_order(tmp_path, small_model, suffix):
+    import trimesh
+
+    from d3dmm.mesh_io import export_mesh
+
+    path = tmp_path / f"face{suffix}"
+    export_mesh(path, small_model.mean, small_model.triangles, colors=small_model.albedo_mean)
+    mesh = trimesh.load(path, process=False)
+    np.testing.assert_allclose(mesh.vertices, small_model.mean, atol=1e-5)
+    np.testing.assert_array_equal(mesh.faces, small_model.triangles)
+    with pytest.raises(ValueError, match="unknown mesh type 'xyz'"):
+        export_mesh(tmp_path / "face.xyz", small_model.mean, small_model.triangles)
