@@ -17,6 +17,18 @@ from ._open3d import open3d
 # Casting from well in front of the surface keeps hits exact; coordinates are
 # shifted near zero first because open3d works in float32.
 _RAY_MARGIN_MM = 10.0
+# Threads open3d may use per ray cast; 0 lets it take every core.
+_RAYCAST_THREADS = [0]
+
+
+def set_raycast_threads(n):
+    """Limit open3d's ray casting to ``n`` threads (0: all cores); returns the previous value.
+
+    Worker processes that already split the cores between them run faster with 1.
+    """
+    previous = _RAYCAST_THREADS[0]
+    _RAYCAST_THREADS[0] = int(n)
+    return previous
 
 
 @dataclass(frozen=True)
@@ -65,14 +77,25 @@ class Rendering:
     normals: np.ndarray
 
 
+def interpolate(weights, triangles, values):
+    """Barycentric interpolation of per-vertex ``values`` (n, c) over ``triangles`` (p, 3) with ``weights`` (p, 3).
+
+    Written out per corner because ``einsum`` over (p, 3, c) is several times slower here.
+    """
+    out = weights[:, 0:1] * values[triangles[:, 0]]
+    out += weights[:, 1:2] * values[triangles[:, 1]]
+    out += weights[:, 2:3] * values[triangles[:, 2]]
+    return out
+
+
 def vertex_normals(vertices, triangles):
     """Area-weighted unit vertex normals, ``(n, 3)``, by the right-hand rule."""
     v = np.asarray(vertices, dtype=float)
     t = np.asarray(triangles)
     face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    out = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(out, t[:, k], face)
+    # bincount accumulates many times faster than np.add.at.
+    corners = t.reshape(-1)
+    out = np.stack([np.bincount(corners, np.repeat(face[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     return out / np.where(norm > 0, norm, 1.0)
 
@@ -111,7 +134,7 @@ class MeshRenderer:
         rays[..., 0] = xy_mm[..., 0] - self.offset[0]
         rays[..., 1] = xy_mm[..., 1] - self.offset[1]
         rays[..., 5] = 1.0
-        hits = self.scene.cast_rays(o3d.core.Tensor(rays))
+        hits = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=_RAYCAST_THREADS[0])
         t = hits["t_hit"].numpy().astype(float)
         ids = hits["primitive_ids"].numpy().astype(np.int64)
         uv = hits["primitive_uvs"].numpy().astype(float)
@@ -159,7 +182,7 @@ class MeshRenderer:
             flat = (ys.ravel() * width + xs.ravel())[hit]
             w = np.column_stack([1.0 - uv[hit, 0] - uv[hit, 1], uv[hit, 0], uv[hit, 1]])
             tri = self.triangles[tri_id[hit]]
-            n = np.einsum("pk,pkc->pc", w, self.normals[tri])
+            n = interpolate(w, tri, self.normals)
             # A mesh wound the other way still shades correctly: normals face the camera.
             n *= np.where(n[:, 2:3] > 0, -1.0, 1.0)
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -168,7 +191,7 @@ class MeshRenderer:
             bary[flat] = w
             normals[flat] = n
             if shade:
-                colour = 0.7 if albedo is None else np.einsum("pk,pkc->pc", w, np.asarray(albedo, dtype=float)[tri])
+                colour = 0.7 if albedo is None else interpolate(w, tri, np.asarray(albedo, dtype=float))
                 light = light or Light()
                 direction = np.asarray(light.direction, dtype=float)
                 direction = direction / np.linalg.norm(direction)

@@ -14,6 +14,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from d3dmm.landmarks import BROWS, LEFT_EYE, RIGHT_EYE
+from d3dmm.render import interpolate
 
 # Extra blobs are added until a "hard" sample loses at least this much of its face.
 HARD_MIN_INVALID = 0.30
@@ -30,7 +31,7 @@ def canonical_positions(model, rendering):
     """(p, 3) float: each face pixel's point on the model's mean shape, mm, in ``rendering.mask`` order."""
     mask = rendering.mask
     tri = model.triangles[rendering.triangle_ids[mask]]
-    return np.einsum("pk,pkc->pc", rendering.barycentrics[mask], model.mean[tri])
+    return interpolate(rendering.barycentrics[mask], tri, model.mean)
 
 
 def _brow_polyline(model, per_segment=6):

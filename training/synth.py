@@ -16,11 +16,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
+from d3dmm.config import DataConfig
 from d3dmm.fileio import write_json
 from d3dmm.model_io import load_model_npz, save_model_npz
 from d3dmm.pose import WeakPerspectivePose
-from d3dmm.render import MeshRenderer
+from d3dmm.render import MeshRenderer, set_raycast_threads
 from d3dmm.sample import Sample, save_sample
 
 from .defects import add_depth_noise, defect_mask
@@ -131,13 +133,11 @@ def _read_meta(path):
         return json.loads(str(data["meta"]))
 
 
-def _generate(out, model_path, data_dict, indices, previews):
-    from d3dmm.config import DataConfig
-
-    from threadpoolctl import threadpool_limits
-
+def _generate(out, model_path, data_dict, indices, previews, single_thread):
     data = DataConfig(**data_dict)
     model = _worker_model(model_path)
+    if single_thread:
+        set_raycast_threads(1)
     # One BLAS thread everywhere: a matrix product's bits must not depend on -j.
     with threadpool_limits(limits=1):
         return _generate_chunk(out, model, data, indices, previews)
@@ -233,7 +233,7 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     chunks = [list(range(i, min(i + chunk, n_samples))) for i in range(0, n_samples, chunk)]
     results = []
     jobs = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
-        delayed(_generate)(str(out), str(model_path), data_dict, c, previews) for c in chunks
+        delayed(_generate)(str(out), str(model_path), data_dict, c, previews, n_jobs != 1) for c in chunks
     )
     with tqdm(total=n_samples, desc="synth", unit="sample", disable=not progress) as bar:
         for part in jobs:
