@@ -29,9 +29,10 @@ def _centre(model, group):
 
 def canonical_positions(model, rendering):
     """(p, 3) float: each face pixel's point on the model's mean shape, mm, in ``rendering.mask`` order."""
-    mask = rendering.mask
-    tri = model.triangles[rendering.triangle_ids[mask]]
-    return interpolate(rendering.barycentrics[mask], tri, model.mean)
+    # Integer take on flat arrays is much faster than boolean indexing of (H, W, 3).
+    idx = np.flatnonzero(rendering.mask)
+    tri = model.triangles[rendering.triangle_ids.reshape(-1)[idx]]
+    return interpolate(rendering.barycentrics.reshape(-1, 3)[idx], tri, model.mean)
 
 
 def _brow_polyline(model, per_segment=6):
@@ -80,8 +81,11 @@ def defect_mask(model, rendering, rng, level="typical"):
             drop |= ((x - c[0]) / (17 * s)) ** 2 + ((y - c[1]) / (8 * s)) ** 2 < 1
     brow = _brow_polyline(model)
     if len(brow) and rng.random() < 0.7:
-        near = cKDTree(brow[:, :2]).query(pos[:, :2], distance_upper_bound=6.0)[0]
-        drop |= near < rng.uniform(3.0, 6.0)
+        width = rng.uniform(3.0, 6.0)
+        # Only pixels in the brows' bounding box can be near them.
+        lo, hi = brow[:, :2].min(axis=0) - width, brow[:, :2].max(axis=0) + width
+        box = np.flatnonzero((x > lo[0]) & (x < hi[0]) & (y > lo[1]) & (y < hi[1]))
+        drop[box] |= cKDTree(brow[:, :2]).query(pos[box, :2], distance_upper_bound=width)[0] < width
     if len(brow) and rng.random() < 0.45:
         # Hair over the forehead, with a wavy edge.
         top = brow[:, 1].min() - rng.uniform(2.0, 20.0)
@@ -90,10 +94,11 @@ def defect_mask(model, rendering, rng, level="typical"):
         drop |= _blob(x, y, rng, rng.uniform(8.0, 22.0))
     # Grazing angles: the surface turns away from the sensor.
     cos_limit = np.cos(np.deg2rad(rng.uniform(68.0, 80.0)))
-    drop |= -rendering.normals[face][:, 2] < cos_limit
+    face_idx = np.flatnonzero(face)
+    drop |= -rendering.normals[..., 2].reshape(-1)[face_idx] < cos_limit
     # Silhouette dropout: a band along the outline.
     band = int(rng.integers(1, 4))
-    drop |= ~ndimage.binary_erosion(face, iterations=band, border_value=0)[face]
+    drop |= ~ndimage.binary_erosion(face, iterations=band, border_value=0).reshape(-1)[face_idx]
     if level == "hard":
         n = 0
         while drop.sum() < HARD_MIN_INVALID * len(drop) and n < HARD_MAX_BLOBS:
