@@ -72,11 +72,14 @@ class Template:
     uv : (n, 2) float, mm
     triangles : (m, 3) int, normals (right-hand rule) toward the camera (-z)
     landmark_ids : (68,) int, vertex ids
+    rbf_weights : (n, g*g) float
+        The smooth-variation bumps at each vertex (fixed per template, so computed once).
     """
 
     uv: np.ndarray
     triangles: np.ndarray
     landmark_ids: np.ndarray
+    rbf_weights: np.ndarray
 
 
 def _inside(uv, margin=0.0):
@@ -127,7 +130,7 @@ def make_template(spacing_mm=1.8):
     flip = cross > 0
     triangles[flip] = triangles[flip][:, [0, 2, 1]]
     triangles = triangles[np.abs(cross) > 1e-9 * spacing_mm**2]
-    return Template(uv=uv, triangles=triangles, landmark_ids=nearest.astype(np.int64))
+    return Template(uv=uv, triangles=triangles, landmark_ids=nearest.astype(np.int64), rbf_weights=_rbf_weights(uv))
 
 
 def draw_parameters(rng):
@@ -236,7 +239,7 @@ def face_shape(template, params):
     xy = warp(template.uv, params)
     z = -relief(template.uv, params)
     out = np.column_stack([xy, z])
-    out += _rbf_weights(template.uv) @ params["rbf"]
+    out += template.rbf_weights @ params["rbf"]
     return out
 
 

@@ -8,6 +8,7 @@ correspondence, as in FRGC's range and colour images.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,33 +49,82 @@ class Light:
     diffuse: float = 0.65
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class Rendering:
-    """What one render gives, all (H, W) arrays in pixel correspondence.
+    """What one render gives: per-hit values, and full (H, W) arrays in pixel correspondence.
+
+    The renderer computes values for the hit pixels only; the full-frame arrays are
+    built on first access.
 
     Attributes
     ----------
-    image : (H, W, 3) float in [0, 1], or None
-        Shaded RGB; 0 where no surface.
-    depth : (H, W) float, millimetres
-        Camera-frame z, NaN where no surface.
-    mask : (H, W) bool
-        Surface hit.
-    points : (H, W, 3) float, millimetres, camera frame; NaN where no surface
-    triangle_ids : (H, W) int, -1 where no surface
-    barycentrics : (H, W, 3) float
+    height, width : int, pixels
+    pixels_per_mm : float
+    pixels : (p,) int
+        Flat indices (``row * width + column``) of the pixels that hit the surface.
+    hit_depth : (p,) float, millimetres
+    hit_triangles : (p,) int
+    hit_barycentrics : (p, 3) float
         Weights of the triangle's three vertices.
-    normals : (H, W, 3) float
+    hit_normals : (p, 3) float
         Interpolated unit vertex normals, camera frame, facing the camera.
+    hit_colour : (p, 3) float in [0, 1], or None
+        Shaded RGB, when shading was asked for.
     """
 
-    image: np.ndarray | None
-    depth: np.ndarray
-    mask: np.ndarray
-    points: np.ndarray
-    triangle_ids: np.ndarray
-    barycentrics: np.ndarray
-    normals: np.ndarray
+    height: int
+    width: int
+    pixels_per_mm: float
+    pixels: np.ndarray
+    hit_depth: np.ndarray
+    hit_triangles: np.ndarray
+    hit_barycentrics: np.ndarray
+    hit_normals: np.ndarray
+    hit_colour: np.ndarray | None = None
+
+    def _full(self, values, fill, dtype=float):
+        shape = (self.height * self.width,) + values.shape[1:]
+        out = np.full(shape, fill, dtype=dtype)
+        out[self.pixels] = values
+        return out.reshape((self.height, self.width) + values.shape[1:])
+
+    @functools.cached_property
+    def mask(self):
+        """(H, W) bool: surface hit."""
+        return self._full(np.ones(len(self.pixels), bool), False, bool)
+
+    @functools.cached_property
+    def depth(self):
+        """(H, W) float, millimetres: camera-frame z, NaN where no surface."""
+        return self._full(self.hit_depth, np.nan)
+
+    @functools.cached_property
+    def points(self):
+        """(H, W, 3) float, millimetres, camera frame: the hit points, NaN where no surface."""
+        xyz = np.column_stack([self.pixels % self.width, self.pixels // self.width, np.zeros(len(self.pixels))])
+        xyz = xyz / self.pixels_per_mm
+        xyz[:, 2] = self.hit_depth
+        return self._full(xyz, np.nan)
+
+    @functools.cached_property
+    def triangle_ids(self):
+        """(H, W) int: hit triangle, -1 where no surface."""
+        return self._full(self.hit_triangles, -1, np.int64)
+
+    @functools.cached_property
+    def barycentrics(self):
+        """(H, W, 3) float: barycentric weights, 0 where no surface."""
+        return self._full(self.hit_barycentrics, 0.0)
+
+    @functools.cached_property
+    def normals(self):
+        """(H, W, 3) float: unit normals facing the camera, 0 where no surface."""
+        return self._full(self.hit_normals, 0.0)
+
+    @functools.cached_property
+    def image(self):
+        """(H, W, 3) float in [0, 1]: the shaded image, 0 where no surface; None without shading."""
+        return None if self.hit_colour is None else self._full(self.hit_colour, 0.0)
 
 
 def interpolate(weights, triangles, values):
@@ -163,50 +213,36 @@ class MeshRenderer:
             raise ValueError(f"image size: expected positive height and width, got {height}x{width}")
         if not pixels_per_mm > 0:
             raise ValueError(f"pixels_per_mm: expected a positive value, got {pixels_per_mm}")
-        size = height * width
-        depth = np.full(size, np.nan)
-        ids = np.full(size, -1, dtype=np.int64)
-        bary = np.zeros((size, 3))
-        normals = np.zeros((size, 3))
-        image = np.zeros((size, 3)) if shade else None
         # Only pixels inside the mesh's bounding box can be hit: cast those, then
         # compute every attribute for the hit pixels alone.
         lo = np.floor(self.vertices[:, :2].min(axis=0) * pixels_per_mm).astype(int)
         hi = np.ceil(self.vertices[:, :2].max(axis=0) * pixels_per_mm).astype(int)
         c0, r0 = max(lo[0], 0), max(lo[1], 0)
         c1, r1 = min(hi[0], width - 1), min(hi[1], height - 1)
-        if c1 >= c0 and r1 >= r0:
-            ys, xs = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
-            xy = np.stack([xs.ravel(), ys.ravel()], axis=-1) / pixels_per_mm
-            t, hit, tri_id, uv = self._cast(xy)
-            flat = (ys.ravel() * width + xs.ravel())[hit]
-            w = np.column_stack([1.0 - uv[hit, 0] - uv[hit, 1], uv[hit, 0], uv[hit, 1]])
-            tri = self.triangles[tri_id[hit]]
-            n = interpolate(w, tri, self.normals)
-            # A mesh wound the other way still shades correctly: normals face the camera.
-            n *= np.where(n[:, 2:3] > 0, -1.0, 1.0)
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-            depth[flat] = t[hit]
-            ids[flat] = tri_id[hit]
-            bary[flat] = w
-            normals[flat] = n
-            if shade:
-                colour = 0.7 if albedo is None else interpolate(w, tri, np.asarray(albedo, dtype=float))
-                light = light or Light()
-                direction = np.asarray(light.direction, dtype=float)
-                direction = direction / np.linalg.norm(direction)
-                lambert = np.clip(n @ direction, 0.0, None)
-                image[flat] = np.clip(colour * (light.ambient + light.diffuse * lambert)[:, None], 0.0, 1.0)
-        points = np.full((size, 3), np.nan)
-        hit_px = np.flatnonzero(ids >= 0)
-        points[hit_px, 0] = (hit_px % width) / pixels_per_mm
-        points[hit_px, 1] = (hit_px // width) / pixels_per_mm
-        points[hit_px, 2] = depth[hit_px]
-        shape2, shape3 = (height, width), (height, width, 3)
-        return Rendering(
-            None if image is None else image.reshape(shape3), depth.reshape(shape2), (ids >= 0).reshape(shape2),
-            points.reshape(shape3), ids.reshape(shape2), bary.reshape(shape3), normals.reshape(shape3),
-        )
+        if c1 < c0 or r1 < r0:
+            empty = np.zeros((0, 3))
+            return Rendering(height, width, pixels_per_mm, np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64),
+                             empty, empty, empty if shade else None)
+        ys, xs = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+        xy = np.stack([xs.ravel(), ys.ravel()], axis=-1) / pixels_per_mm
+        t, hit, tri_id, uv = self._cast(xy)
+        pixels = (ys.ravel() * width + xs.ravel())[hit]
+        w = np.column_stack([1.0 - uv[hit, 0] - uv[hit, 1], uv[hit, 0], uv[hit, 1]])
+        tri_id = tri_id[hit]
+        tri = self.triangles[tri_id]
+        n = interpolate(w, tri, self.normals)
+        # A mesh wound the other way still shades correctly: normals face the camera.
+        n *= np.where(n[:, 2:3] > 0, -1.0, 1.0)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        colour = None
+        if shade:
+            base = 0.7 if albedo is None else interpolate(w, tri, np.asarray(albedo, dtype=float))
+            light = light or Light()
+            direction = np.asarray(light.direction, dtype=float)
+            direction = direction / np.linalg.norm(direction)
+            lambert = np.clip(n @ direction, 0.0, None)
+            colour = np.clip(base * (light.ambient + light.diffuse * lambert)[:, None], 0.0, 1.0)
+        return Rendering(height, width, pixels_per_mm, pixels, t[hit], tri_id, w, n, colour)
 
     def visible(self, tolerance_mm=0.5):
         """Which vertices the camera sees: the first hit along their ray is at them.

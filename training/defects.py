@@ -28,11 +28,8 @@ def _centre(model, group):
 
 
 def canonical_positions(model, rendering):
-    """(p, 3) float: each face pixel's point on the model's mean shape, mm, in ``rendering.mask`` order."""
-    # Integer take on flat arrays is much faster than boolean indexing of (H, W, 3).
-    idx = np.flatnonzero(rendering.mask)
-    tri = model.triangles[rendering.triangle_ids.reshape(-1)[idx]]
-    return interpolate(rendering.barycentrics.reshape(-1, 3)[idx], tri, model.mean)
+    """(p, 3) float: each hit pixel's point on the model's mean shape, mm, in ``rendering.pixels`` order."""
+    return interpolate(rendering.hit_barycentrics, model.triangles[rendering.hit_triangles], model.mean)
 
 
 def _brow_polyline(model, per_segment=6):
@@ -94,19 +91,18 @@ def defect_mask(model, rendering, rng, level="typical"):
         drop |= _blob(x, y, rng, rng.uniform(8.0, 22.0))
     # Grazing angles: the surface turns away from the sensor.
     cos_limit = np.cos(np.deg2rad(rng.uniform(68.0, 80.0)))
-    face_idx = np.flatnonzero(face)
-    drop |= -rendering.normals[..., 2].reshape(-1)[face_idx] < cos_limit
+    drop |= -rendering.hit_normals[:, 2] < cos_limit
     # Silhouette dropout: a band along the outline.
     band = int(rng.integers(1, 4))
-    drop |= ~ndimage.binary_erosion(face, iterations=band, border_value=0).reshape(-1)[face_idx]
+    drop |= ~ndimage.binary_erosion(face, iterations=band, border_value=0).reshape(-1)[rendering.pixels]
     if level == "hard":
         n = 0
         while drop.sum() < HARD_MIN_INVALID * len(drop) and n < HARD_MAX_BLOBS:
             drop |= _blob(x, y, rng, rng.uniform(10.0, 22.0))
             n += 1
-    out = np.zeros_like(face)
-    out[face] = drop
-    return out
+    out = np.zeros(face.size, dtype=bool)
+    out[rendering.pixels] = drop
+    return out.reshape(face.shape)
 
 
 def _blob(x, y, rng, radius):

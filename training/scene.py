@@ -34,17 +34,34 @@ def random_light(rng):
     return Light(direction=tuple(direction / np.linalg.norm(direction)), ambient=ambient, diffuse=1.0 - ambient * 0.6)
 
 
-def compose(face, mask, background, rng, noise_grey=(1.0, 4.0)):
-    """The face over the background, slightly blurred, with sensor noise; ``(H, W, 3)`` uint8."""
+def compose(rendering, background, rng, noise_grey=(1.0, 4.0)):
+    """The rendered face over the background, slightly blurred, with sensor noise.
+
+    Parameters
+    ----------
+    rendering : Rendering
+        A shaded render.
+    background : (H, W, 3) float in [0, 1]
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    (H, W, 3) uint8
+    """
     image = background.astype(np.float32)
-    rows, cols = np.nonzero(mask)
-    if len(rows):
+    if len(rendering.pixels):
         # Blend inside the face's bounding box only (plus the soft edge's reach).
-        r0, r1 = max(rows.min() - 3, 0), rows.max() + 4
-        c0, c1 = max(cols.min() - 3, 0), cols.max() + 4
-        soft = cv2.GaussianBlur(mask[r0:r1, c0:c1].astype(np.float32), (0, 0), 0.7)[..., None]
+        rows, cols = np.divmod(rendering.pixels, rendering.width)
+        r0, r1 = max(rows.min() - 3, 0), min(rows.max() + 4, rendering.height)
+        c0, c1 = max(cols.min() - 3, 0), min(cols.max() + 4, rendering.width)
+        local = (rows - r0) * (c1 - c0) + (cols - c0)
+        face = np.zeros(((r1 - r0) * (c1 - c0), 3), np.float32)
+        face[local] = rendering.hit_colour
+        mask = np.zeros((r1 - r0) * (c1 - c0), np.float32)
+        mask[local] = 1.0
+        soft = cv2.GaussianBlur(mask.reshape(r1 - r0, c1 - c0), (0, 0), 0.7)[..., None]
         box = image[r0:r1, c0:c1]
-        image[r0:r1, c0:c1] = box + soft * (face[r0:r1, c0:c1].astype(np.float32) - box)
+        image[r0:r1, c0:c1] = box + soft * (face.reshape(r1 - r0, c1 - c0, 3) - box)
     image = cv2.GaussianBlur(image, (0, 0), 0.6) * np.float32(255.0)
     # OpenCV's generator is several times faster than numpy's for a full image of
     # noise; seeding it from the sample's generator keeps the output deterministic.

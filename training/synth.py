@@ -73,10 +73,10 @@ def make_sample(model, identities, data, index):
     camera_vertices = pose.to_camera(face.vertices, ppm)
     renderer = MeshRenderer(camera_vertices, model.triangles)
     rendering = renderer.render(h, w, ppm, albedo=face.albedo, light=random_light(rng))
-    face_pixels = int(rendering.mask.sum())
+    face_pixels = len(rendering.pixels)
     if face_pixels == 0:
         raise ValueError(f"sample {index}: the face falls outside the {w}x{h} image")
-    image = compose(rendering.image, rendering.mask, clutter(h, w, rng), rng)
+    image = compose(rendering, clutter(h, w, rng), rng)
     drop = defect_mask(model, rendering, rng, data.defects)
     valid = rendering.mask & ~drop
     depth = add_depth_noise(rendering.depth, valid, rng, data.depth_noise_mm)
