@@ -130,11 +130,13 @@ class Rendering:
 def interpolate(weights, triangles, values):
     """Barycentric interpolation of per-vertex ``values`` (n, c) over ``triangles`` (p, 3) with ``weights`` (p, 3).
 
-    Written out per corner because ``einsum`` over (p, 3, c) is several times slower here.
+    Written out per corner with ``np.take``: several times faster here than fancy
+    indexing or ``einsum`` over (p, 3, c).
     """
-    out = weights[:, 0:1] * values[triangles[:, 0]]
-    out += weights[:, 1:2] * values[triangles[:, 1]]
-    out += weights[:, 2:3] * values[triangles[:, 2]]
+    out = np.take(values, triangles[:, 0], axis=0)
+    out *= weights[:, 0:1]
+    out += np.take(values, triangles[:, 1], axis=0) * weights[:, 1:2]
+    out += np.take(values, triangles[:, 2], axis=0) * weights[:, 2:3]
     return out
 
 
@@ -229,7 +231,7 @@ class MeshRenderer:
         pixels = (ys.ravel() * width + xs.ravel())[hit]
         w = np.column_stack([1.0 - uv[hit, 0] - uv[hit, 1], uv[hit, 0], uv[hit, 1]])
         tri_id = tri_id[hit]
-        tri = self.triangles[tri_id]
+        tri = np.take(self.triangles, tri_id, axis=0)
         n = interpolate(w, tri, self.normals)
         # A mesh wound the other way still shades correctly: normals face the camera.
         n *= np.where(n[:, 2:3] > 0, -1.0, 1.0)

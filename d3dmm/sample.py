@@ -105,8 +105,8 @@ def save_sample(sample, path, compress=False):
     arrays = {
         "format_version": np.array(SAMPLE_FORMAT_VERSION),
         "image": sample.image,
-        "points": sample.points.astype(np.float32),
-        "depth": sample.points[..., 2].astype(np.float32),
+        "points": np.asarray(sample.points, dtype=np.float32),
+        "depth": np.ascontiguousarray(sample.points[..., 2], dtype=np.float32),
         "landmarks": np.asarray(sample.landmarks, dtype=np.float32),
         "landmarks_visible": np.asarray(sample.landmarks_visible, dtype=bool),
         "identity": np.array(str(sample.identity)),

@@ -29,7 +29,7 @@ def _centre(model, group):
 
 def canonical_positions(model, rendering):
     """(p, 3) float: each hit pixel's point on the model's mean shape, mm, in ``rendering.pixels`` order."""
-    return interpolate(rendering.hit_barycentrics, model.triangles[rendering.hit_triangles], model.mean)
+    return interpolate(rendering.hit_barycentrics, np.take(model.triangles, rendering.hit_triangles, axis=0), model.mean)
 
 
 def _brow_polyline(model, per_segment=6):
@@ -48,8 +48,8 @@ def _brow_polyline(model, per_segment=6):
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
-def defect_mask(model, rendering, rng, level="typical"):
-    """Pixels of the face a scanner would miss.
+def defect_flags(model, rendering, rng, level="typical"):
+    """Which hit pixels of the face a scanner would miss.
 
     Parameters
     ----------
@@ -61,13 +61,11 @@ def defect_mask(model, rendering, rng, level="typical"):
 
     Returns
     -------
-    (H, W) bool
-        True where the depth is dropped.
+    (p,) bool
+        True where the depth is dropped, in ``rendering.pixels`` order.
     """
-    face = rendering.mask
     if level == "none":
-        return np.zeros_like(face)
-    # Work on the face pixels only, as flat arrays.
+        return np.zeros(len(rendering.pixels), dtype=bool)
     pos = canonical_positions(model, rendering)
     x, y = pos[:, 0], pos[:, 1]
     drop = np.zeros(len(pos), dtype=bool)
@@ -94,15 +92,23 @@ def defect_mask(model, rendering, rng, level="typical"):
     drop |= -rendering.hit_normals[:, 2] < cos_limit
     # Silhouette dropout: a band along the outline.
     band = int(rng.integers(1, 4))
-    drop |= ~ndimage.binary_erosion(face, iterations=band, border_value=0).reshape(-1)[rendering.pixels]
+    drop |= _outline_band(rendering, band)
     if level == "hard":
         n = 0
         while drop.sum() < HARD_MIN_INVALID * len(drop) and n < HARD_MAX_BLOBS:
             drop |= _blob(x, y, rng, rng.uniform(10.0, 22.0))
             n += 1
-    out = np.zeros(face.size, dtype=bool)
-    out[rendering.pixels] = drop
-    return out.reshape(face.shape)
+    return drop
+
+
+def _outline_band(rendering, band):
+    """(p,) bool: hit pixels within ``band`` px of the outline (erosion on the face's bounding box only)."""
+    rows, cols = np.divmod(rendering.pixels, rendering.width)
+    r0, c0 = rows.min(), cols.min()
+    crop = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
+    crop[rows - r0, cols - c0] = True
+    inner = ndimage.binary_erosion(crop, iterations=band, border_value=0)
+    return ~inner[rows - r0, cols - c0]
 
 
 def _blob(x, y, rng, radius):
@@ -114,19 +120,23 @@ def _blob(x, y, rng, radius):
     return np.hypot(x - cx, y - cy) < ragged
 
 
-def add_depth_noise(depth, valid, rng, noise_mm=0.3, spike_fraction=5e-4):
-    """Gaussian noise on valid pixels and a few spike outliers (10-40 mm).
+def add_depth_noise(depth, rng, noise_mm=0.3, spike_fraction=5e-4):
+    """Gaussian noise and a few spike outliers (10-40 mm) on valid depths.
+
+    Parameters
+    ----------
+    depth : (q,) float, millimetres
+        The valid pixels' depths.
 
     Returns
     -------
-    (H, W) float, millimetres, NaN where not ``valid``
+    (q,) float, millimetres
     """
-    out = np.where(valid, depth, np.nan)
-    idx = np.flatnonzero(valid)
+    out = np.array(depth, dtype=float)
     if noise_mm > 0:
-        out.flat[idx] += rng.normal(0.0, noise_mm, len(idx))
-    n_spikes = rng.binomial(len(idx), spike_fraction) if len(idx) else 0
+        out += rng.normal(0.0, noise_mm, len(out))
+    n_spikes = rng.binomial(len(out), spike_fraction) if len(out) else 0
     if n_spikes:
-        pick = rng.choice(idx, n_spikes, replace=False)
-        out.flat[pick] += rng.choice([-1.0, 1.0], n_spikes) * rng.uniform(10.0, 40.0, n_spikes)
+        pick = rng.choice(len(out), n_spikes, replace=False)
+        out[pick] += rng.choice([-1.0, 1.0], n_spikes) * rng.uniform(10.0, 40.0, n_spikes)
     return out

@@ -9,6 +9,7 @@ the paper's Figure 4.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,12 @@ def landmark_albedo(model, rng):
     return np.clip(albedo, 0, 1)
 
 
+@functools.lru_cache(maxsize=2)
+def _template(spacing_mm):
+    # Making a template takes about 50 ms; every chunk of a data set needs the same one.
+    return procedural.make_template(spacing_mm)
+
+
 class IdentitySource:
     """Makes the test identities of one data set.
 
@@ -95,7 +102,7 @@ class IdentitySource:
 
     def template(self):
         if self._template is None:
-            self._template = procedural.make_template(self.model.metadata["spacing_mm"])
+            self._template = _template(self.model.metadata["spacing_mm"])
             if len(self._template.uv) != self.model.n_vertices:
                 raise ValueError("model: its metadata says built-in, but its vertex count differs from the template's")
         return self._template

@@ -25,7 +25,7 @@ from d3dmm.pose import WeakPerspectivePose
 from d3dmm.render import MeshRenderer, set_raycast_threads
 from d3dmm.sample import Sample, save_sample
 
-from .defects import add_depth_noise, defect_mask
+from .defects import add_depth_noise, defect_flags
 from .faces import IdentitySource
 from .scene import clutter, compose, random_light
 
@@ -77,19 +77,20 @@ def make_sample(model, identities, data, index):
     if face_pixels == 0:
         raise ValueError(f"sample {index}: the face falls outside the {w}x{h} image")
     image = compose(rendering, clutter(h, w, rng), rng)
-    drop = defect_mask(model, rendering, rng, data.defects)
-    valid = rendering.mask & ~drop
-    depth = add_depth_noise(rendering.depth, valid, rng, data.depth_noise_mm)
-    points = rendering.points.astype(np.float32)
-    points[..., 2] = depth
-    points[~valid] = np.nan
+    keep = ~defect_flags(model, rendering, rng, data.defects)
+    valid_px = rendering.pixels[keep]
+    points = np.full((h * w, 3), np.nan, dtype=np.float32)
+    points[valid_px, 0] = (valid_px % w) / ppm
+    points[valid_px, 1] = (valid_px // w) / ppm
+    points[valid_px, 2] = add_depth_noise(rendering.hit_depth[keep], rng, data.depth_noise_mm)
+    points = points.reshape(h, w, 3)
     visible_vertices = renderer.visible()
     landmarks = np.full((68, 2), np.nan)
     defined = model.defined_landmarks
     landmarks[defined] = pose.project(face.vertices[model.landmark_ids[defined]])
     visible = np.zeros(68, dtype=bool)
     visible[defined] = visible_vertices[model.landmark_ids[defined]]
-    invalid_fraction = float((rendering.mask & ~valid).sum() / face_pixels)
+    invalid_fraction = float(1.0 - keep.mean())
     return Sample(
         image=image,
         points=points,
@@ -229,7 +230,9 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     if not model_path.is_file():
         save_model_npz(model, model_path)
     start = time.perf_counter()
-    chunk = max(1, min(8, n_samples // (4 * max(n_jobs, 1)) or 1))
+    # Whole identities per chunk, so no identity's face is made twice.
+    per = data.samples_per_identity
+    chunk = per * max(1, min(max(1, 8 // per), data.identities // (4 * max(n_jobs, 1))))
     chunks = [list(range(i, min(i + chunk, n_samples))) for i in range(0, n_samples, chunk)]
     results = []
     jobs = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
