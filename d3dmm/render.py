@@ -225,10 +225,10 @@ class MeshRenderer:
             empty = np.zeros((0, 3))
             return Rendering(height, width, pixels_per_mm, np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64),
                              empty, empty, empty if shade else None)
-        ys, xs = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
-        xy = np.stack([xs.ravel(), ys.ravel()], axis=-1) / pixels_per_mm
+        rows, cols = self._candidates(r0, r1, c0, c1, pixels_per_mm)
+        xy = np.column_stack([cols, rows]) / pixels_per_mm
         t, hit, tri_id, uv = self._cast(xy)
-        pixels = (ys.ravel() * width + xs.ravel())[hit]
+        pixels = (rows * width + cols)[hit]
         w = np.column_stack([1.0 - uv[hit, 0] - uv[hit, 1], uv[hit, 0], uv[hit, 1]])
         tri_id = tri_id[hit]
         tri = np.take(self.triangles, tri_id, axis=0)
@@ -245,6 +245,19 @@ class MeshRenderer:
             lambert = np.clip(n @ direction, 0.0, None)
             colour = np.clip(base * (light.ambient + light.diffuse * lambert)[:, None], 0.0, 1.0)
         return Rendering(height, width, pixels_per_mm, pixels, t[hit], tri_id, w, n, colour)
+
+    def _candidates(self, r0, r1, c0, c1, pixels_per_mm):
+        """Pixels of the box that may see the mesh: inside the convex hull of its projected
+        vertices, grown by a pixel against rounding. Casting only these saves a fifth of the rays."""
+        import cv2
+
+        px = self.vertices[:, :2] * pixels_per_mm - np.array([c0, r0])
+        hull = cv2.convexHull(np.round(px).astype(np.int32))
+        mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+        cv2.fillConvexPoly(mask, hull, 1)
+        mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+        rows, cols = np.nonzero(mask)
+        return rows + r0, cols + c0
 
     def visible(self, tolerance_mm=0.5):
         """Which vertices the camera sees: the first hit along their ray is at them.

@@ -32,12 +32,15 @@ class Identity:
     ----------
     vertices : (n, 3) float, millimetres, model frame (rigidly aligned to the mean)
     albedo : (n, 3) float in [0, 1]
+    alpha : (k,) float, mm
+        Least-squares model coefficients of the vertices (their best model fit).
     floor_rms_mm : float
-        RMS distance of the vertices from their best model fit (least squares).
+        RMS distance of the vertices from that fit.
     """
 
     vertices: np.ndarray
     albedo: np.ndarray
+    alpha: np.ndarray
     floor_rms_mm: float
 
 
@@ -128,6 +131,6 @@ class IdentitySource:
             albedo = model.albedo(model.sample_beta(rng)) if model.albedo_mean is not None else landmark_albedo(model, rng)
         normals = vertex_normals(shape, model.triangles)
         shape = shape + detail_relief(model.mean, rng, self.detail_mm)[:, None] * normals
-        fit = model.instance(model.project_shape(shape))
-        floor = float(np.sqrt(np.mean(np.sum((shape - fit) ** 2, axis=1))))
-        return Identity(vertices=shape, albedo=albedo, floor_rms_mm=floor)
+        alpha = model.project_shape(shape)
+        floor = float(np.sqrt(np.mean(np.sum((shape - model.instance(alpha)) ** 2, axis=1))))
+        return Identity(vertices=shape, albedo=albedo, alpha=alpha, floor_rms_mm=floor)

@@ -11,7 +11,7 @@ from d3dmm.render import Light
 def clutter(height, width, rng):
     """A cluttered background, ``(H, W, 3)`` float in [0, 1]: smooth colour noise and shapes."""
     coarse = rng.uniform(0.1, 0.9, (rng.integers(3, 8), rng.integers(3, 8), 3))
-    image = cv2.resize(coarse.astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    image = cv2.resize(coarse.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
     for _ in range(rng.integers(4, 14)):
         colour = tuple(float(c) for c in rng.uniform(0.0, 1.0, 3))
         kind = rng.integers(3)
@@ -24,7 +24,7 @@ def clutter(height, width, rng):
         else:
             q = (int(rng.integers(0, width)), int(rng.integers(0, height)))
             cv2.line(image, p, q, colour, int(rng.integers(1, 8)))
-    return np.clip(cv2.GaussianBlur(image, (0, 0), 1.5), 0, 1)
+    return image
 
 
 def random_light(rng):

@@ -100,7 +100,7 @@ def make_sample(model, identities, data, index):
         pixels_per_mm=ppm,
         depth_complete=rendering.depth.astype(np.float32),
         pose=pose.full_vector,
-        alpha=model.project_shape(face.vertices),
+        alpha=face.alpha,
         vertices=camera_vertices,
         meta={
             "index": index,
