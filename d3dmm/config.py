@@ -86,10 +86,37 @@ class DataConfig:
 
 @dataclass
 class RegistrationConfig:
-    """``[registration]``: no keys yet (the registration issue adds them)."""
+    """``[registration]``: non-rigid ICP with a 3DMM prior (``registration`` package)."""
+
+    prior: bool = True  # fill rejected/missing correspondences from a fitted 3DMM (false: plain NICP)
+    prior_components: int = 80  # shape components of the in-loop 3DMM fits
+    landmark_lambda_mm2: float = 9.0  # prior weight of the landmark-only fit (landmark noise variance)
+    fit_lambda_mm2: float = 1.0  # prior weight of the fits to correspondences
+    initial_fits: int = 2  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
+    stiffness: list = field(default_factory=lambda: [8.0, 3.0, 1.2, 0.5])  # NICP stiffness per level
+    landmark_weight: list = field(default_factory=lambda: [3.0, 1.5, 0.5, 0.0])  # landmark weight per level
+    iterations_per_level: int = 3
+    refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
+    fill_weight: float = 1.0  # weight of a model-filled target relative to an observed one
+    max_distance_mm: float = 10.0  # reject matches farther than this
+    max_normal_angle_deg: float = 45.0  # reject matches whose normals differ more
+    border_px: int = 2  # scan pixels this close to a hole or the outline are border
+    point_to_plane: bool = True  # pull vertices onto the scan's tangent plane (no sliding along it)
+    target_components: int = 0  # components of the equation-16 target fit (0: all)
+    target_lambda_mm2: float = 0.1  # prior weight of the target fit
 
     def validate(self, where):
-        pass
+        if len(self.stiffness) == 0 or len(self.stiffness) != len(self.landmark_weight):
+            raise ValueError(f"{where} stiffness and landmark_weight: expected lists of the same non-zero length, "
+                             f"got {len(self.stiffness)} and {len(self.landmark_weight)}")
+        for key in ("prior_components", "iterations_per_level", "max_distance_mm", "max_normal_angle_deg"):
+            _positive(where, key, getattr(self, key))
+        for key in ("landmark_lambda_mm2", "fit_lambda_mm2", "fill_weight", "target_lambda_mm2", "border_px",
+                    "initial_fits", "target_components"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
+        if any(a <= 0 for a in self.stiffness):
+            raise ValueError(f"{where} stiffness: expected positive values, got {self.stiffness}")
 
 
 @dataclass
@@ -140,6 +167,10 @@ def _coerce(where, key, value, expected):
     elif expected is str:
         if isinstance(value, str):
             return value
+    elif expected is list:
+        if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            return [float(v) for v in value]
+        raise ValueError(f"{where} {key}: expected a list of numbers, got {value!r}")
     raise ValueError(f"{where} {key}: expected {expected.__name__}, got {type(value).__name__} {value!r}")
 
 
@@ -159,7 +190,7 @@ def config_from_dict(data, source="config"):
             if key not in keys:
                 known = ", ".join(keys) or "none yet"
                 raise ValueError(f"{where} unknown key {key!r} (known: {known})")
-            expected = type(keys[key].default)
+            expected = type(getattr(section, key))
             setattr(section, key, _coerce(where, key, value, expected))
     for name in sections:
         getattr(config, name).validate(f"{source}: [{name}]")

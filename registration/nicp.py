@@ -1,0 +1,169 @@
+"""Optimal-step non-rigid ICP (Amberg, Romdhani, Vetter, CVPR 2007): one step's sparse system.
+
+Each template vertex ``v_i`` gets an affine transform ``X_i`` (4 x 3) and moves to
+``[v_i, 1] X_i``. One step minimises
+
+    alpha^2 sum_(i,j) |(X_i - X_j) G|^2  +  sum_i w_i^2 |[v_i, 1] X_i - u_i|^2,
+
+(stiffness over mesh edges, ``G = diag(1, 1, 1, gamma)``; a data target ``u_i`` with
+weight ``w_i`` per vertex: closest scan points, landmarks and model-filled targets all
+merge into one target per vertex, since two quadratic pulls on one point are one pull
+toward their weighted mean). Its normal equations are ``A X = B`` with
+``A = alpha^2 (L kron G^2) + blockdiag(w_i^2 v~_i v~_i^T)``, ``L`` the edge Laplacian:
+the pattern is fixed per template, so it is computed once and only values change.
+Coordinates are centred and scaled to about unit size so ``gamma = 1`` balances the
+linear and translational parts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def mesh_edges(triangles):
+    """Unique undirected edges ``(e, 2)`` of a triangle mesh."""
+    t = np.asarray(triangles)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    e.sort(axis=1)
+    return np.unique(e, axis=0)
+
+
+class NICPSystem:
+    """The step system of optimal-step NICP for one template.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, mm
+        The template the affine transforms act on.
+    triangles : (m, 3) int
+    gamma : float
+        Weight of the translational part in the stiffness term.
+    scale_mm : float, optional
+        Coordinate unit; default the template's RMS radius.
+    """
+
+    def __init__(self, vertices, triangles, gamma=1.0, scale_mm=None):
+        vertices = np.asarray(vertices, dtype=float)
+        n = len(vertices)
+        self.n = n
+        self.centre = vertices.mean(axis=0)
+        self.unit = float(scale_mm or np.sqrt(np.mean(np.sum((vertices - self.centre) ** 2, axis=1))))
+        v = (vertices - self.centre) / self.unit
+        self.vh = np.column_stack([v, np.ones(n)])  # (n, 4)
+        edges = mesh_edges(triangles)
+        self.edges = edges
+        m = len(edges)
+        incidence = sp.coo_matrix(
+            (np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)], np.r_[edges[:, 0], edges[:, 1]])),
+            shape=(m, n),
+        ).tocsr()
+        laplacian = (incidence.T @ incidence).tocoo()
+        g2 = np.array([1.0, 1.0, 1.0, gamma**2])
+        # Stiffness entries: L[i, j] * g2[c] at (4i + c, 4j + c).
+        c = np.arange(4)
+        s_rows = (4 * laplacian.row[:, None] + c).reshape(-1)
+        s_cols = (4 * laplacian.col[:, None] + c).reshape(-1)
+        self._s_vals = (laplacian.data[:, None] * g2).reshape(-1)
+        # Data entries: dense 4 x 4 blocks on the diagonal.
+        a, b = np.meshgrid(c, c, indexing="ij")
+        d_rows = (4 * np.arange(n)[:, None] + a.reshape(-1)).reshape(-1)
+        d_cols = (4 * np.arange(n)[:, None] + b.reshape(-1)).reshape(-1)
+        self._outer = (self.vh[:, :, None] * self.vh[:, None, :]).reshape(n, 16)
+        size = 4 * n
+        # The union pattern in CSC order, and where each term's entries land in it.
+        s_keys = s_cols.astype(np.int64) * size + s_rows
+        d_keys = d_cols.astype(np.int64) * size + d_rows
+        keys = np.unique(np.concatenate([s_keys, d_keys]))
+        self._s_pos = np.searchsorted(keys, s_keys)
+        self._d_pos = np.searchsorted(keys, d_keys)
+        self.indices = (keys % size).astype(np.int32)
+        cols = keys // size
+        self.indptr = np.searchsorted(cols, np.arange(size + 1)).astype(np.int32)
+        self.nnz = len(keys)
+        self.size = size
+        self.factorisations = 0
+        self.cg_iterations = 0
+        self._factor = None
+        self._x = None
+
+    def matrix_values(self, alpha, weights2):
+        """CSC values of the normal matrix for stiffness ``alpha`` and squared weights ``(n,)``."""
+        values = np.bincount(self._s_pos, self._s_vals * alpha**2, minlength=self.nnz)
+        values += np.bincount(self._d_pos, (self._outer * weights2[:, None]).reshape(-1), minlength=self.nnz)
+        return values
+
+    def matrix(self, alpha, weights2):
+        """The normal matrix as ``scipy.sparse.csc_matrix`` (4n, 4n)."""
+        return sp.csc_matrix((self.matrix_values(alpha, weights2), self.indices, self.indptr), shape=(self.size,) * 2)
+
+    def rhs(self, weights2, targets):
+        """Right-hand side ``(4n, 3)`` for targets ``(n, 3)`` in mm."""
+        u = (np.asarray(targets, dtype=float) - self.centre) / self.unit
+        return (weights2[:, None, None] * self.vh[:, :, None] * u[:, None, :]).reshape(self.size, 3)
+
+    def apply(self, x):
+        """Deformed vertices ``(n, 3)`` in mm for transforms ``x`` (4n, 3)."""
+        x = x.reshape(self.n, 4, 3)
+        return np.einsum("na,nac->nc", self.vh, x) * self.unit + self.centre
+
+    def factor(self, alpha, weights2):
+        """Cholesky-factor the normal matrix (cholespy reads its lower triangle)."""
+        from cholespy import CholeskySolverD, MatrixType
+
+        lower = sp.tril(self.matrix(alpha, weights2)).tocsc()
+        lower.sort_indices()
+        self._factor = CholeskySolverD(self.size, lower.indptr.astype(np.int32), lower.indices.astype(np.int32),
+                                       lower.data, MatrixType.CSC)
+        self.factorisations += 1
+
+    def _precondition(self, r):
+        out = np.zeros_like(r)
+        self._factor.solve(np.ascontiguousarray(r), out)
+        return out
+
+    def solve(self, alpha, weights2, targets, refactor=False, rtol=1e-4, max_cg=30):
+        """One step: the transforms minimising the cost, as deformed vertices ``(n, 3)``, mm.
+
+        A factorisation is expensive (about 0.4 s for 6k vertices), a solve with it
+        cheap, so the last factor serves as the preconditioner of conjugate gradients,
+        warm-started from the previous step, while only the weights or the stiffness
+        changed a little. ``refactor`` (or CG not converging in ``max_cg`` iterations)
+        makes a new factor for this system.
+        """
+        b = np.ascontiguousarray(self.rhs(weights2, targets))
+        if refactor or getattr(self, "_factor", None) is None:
+            self.factor(alpha, weights2)
+            x = self._precondition(b)
+        else:
+            a = self.matrix(alpha, weights2).tocsr()
+            x, converged = self._pcg(a, b, rtol, max_cg)
+            if not converged:
+                self.factor(alpha, weights2)
+                x = self._precondition(b)
+        self._x = x
+        return self.apply(x)
+
+    def _pcg(self, a, b, rtol, max_iter):
+        """Conjugate gradients on the three right-hand sides at once, preconditioned by the factor."""
+        x = self._x.copy() if getattr(self, "_x", None) is not None else self._precondition(b)
+        r = b - a @ x
+        norm_b = np.maximum(np.linalg.norm(b, axis=0), 1e-300)
+        if (np.linalg.norm(r, axis=0) / norm_b).max() < rtol:
+            return x, True
+        z = self._precondition(r)
+        p = z.copy()
+        rz = np.sum(r * z, axis=0)
+        for _ in range(max_iter):
+            ap = a @ p
+            step = rz / np.sum(p * ap, axis=0)
+            x += step * p
+            r -= step * ap
+            self.cg_iterations += 1
+            if (np.linalg.norm(r, axis=0) / norm_b).max() < rtol:
+                return x, True
+            z = self._precondition(r)
+            rz_new = np.sum(r * z, axis=0)
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        return x, False

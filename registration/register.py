@@ -1,0 +1,201 @@
+"""Register a 3DMM template onto one depth scan and fit the regression targets.
+
+1. Lift the 2D landmarks to 3D through the depth image (a landmark in a hole is dropped).
+2. Similarity-align the model's landmarks to them, then a prior-regularised 3DMM fit to
+   the landmarks; optionally a few 3DMM fits to closest scan points.
+3. Optimal-step non-rigid ICP from that template, stiffness and landmark weight
+   decreasing; matches are closest valid scan points, rejected when too far, when the
+   normals disagree, or on the scan's border.
+4. With the prior (the paper's contribution), every iteration fits the 3DMM to the
+   accepted matches, and each vertex without one takes its target from that fit, so
+   holes are filled by the model's prior rather than by stiffness alone.
+5. Equation 16: shape and pose fitted to the registered template are the targets.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from d3dmm.config import RegistrationConfig
+from d3dmm.render import vertex_normals
+
+from .fit import ModelFit, fit_model
+from .lift import lift_landmarks
+from .nicp import NICPSystem
+from .scan import Matching, Scan
+
+MIN_LANDMARKS = 4
+# A face scan in millimetres spans about 100-300 mm; outside this range the units are wrong.
+SCAN_EXTENT_RANGE_MM = (40.0, 1000.0)
+
+
+@dataclass(eq=False)
+class RegistrationResult:
+    """A registered template and its equation-16 fit.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float, camera-frame mm
+        The registered template, in correspondence with the model.
+    observed : (n, 1) bool
+        Vertices whose final target was a scan point (False: filled from the model or
+        by stiffness).
+    alpha : (k,) float, mm
+        Target shape coefficients.
+    pose : WeakPerspectivePose
+        Target pose (for the sample's camera).
+    fit : ModelFit
+        The target fit as a similarity.
+    scan_residual_mm : float
+        Mean distance of observed vertices to their matches.
+    target_rms_mm : float
+        RMS distance between the registered template and the target fit.
+    start : (n, 3) float, camera-frame mm
+        The NICP start (the landmark and closest-point fits).
+    landmarks_used : int
+    diagnostics : list of dict
+        One per NICP iteration: stiffness, landmark weight, accepted fraction, residual.
+    seconds : float
+    """
+
+    vertices: np.ndarray
+    observed: np.ndarray
+    alpha: np.ndarray
+    pose: object
+    fit: ModelFit
+    scan_residual_mm: float
+    target_rms_mm: float
+    start: np.ndarray
+    landmarks_used: int
+    diagnostics: list = field(default_factory=list)
+    factorisations: int = 0
+    cg_iterations: int = 0
+    seconds: float = 0.0
+
+
+def check_scan_units(points, model):
+    """Refuse a scan whose size says it is not in millimetres (metres, say)."""
+    valid = np.isfinite(points).all(axis=-1)
+    if not valid.any():
+        raise ValueError("scan: no valid pixel")
+    p = points[valid]
+    extent = float(np.max(np.percentile(p[:, :2], 99, axis=0) - np.percentile(p[:, :2], 1, axis=0)))
+    lo, hi = SCAN_EXTENT_RANGE_MM
+    if not lo <= extent <= hi:
+        raise ValueError(
+            f"scan: the valid points span {extent:g} units; a face in millimetres spans {lo:g}-{hi:g} "
+            "(model and scan units disagree: metres instead of millimetres?)"
+        )
+
+
+def usable_landmarks(model, points, landmarks):
+    """Landmarks the model defines and the scan has a depth for: ``(ids, targets)``."""
+    landmarks = np.asarray(landmarks, dtype=float)
+    if landmarks.shape != (68, 2):
+        raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
+    if np.isinf(landmarks).any():
+        raise ValueError("landmarks: infinite values")
+    lifted = lift_landmarks(points, landmarks)
+    keep = np.isfinite(lifted[:, 0]) & (model.landmark_ids >= 0)
+    if keep.sum() < MIN_LANDMARKS:
+        raise ValueError(
+            f"landmarks: only {int(keep.sum())} usable (defined by the model, finite, and on valid depth); "
+            f"need at least {MIN_LANDMARKS}"
+        )
+    return model.landmark_ids[keep], lifted[keep]
+
+
+def register(model, points, landmarks, pixels_per_mm, config=None):
+    """Register the model's template onto one scan.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    points : (H, W, 3) float, camera-frame mm; NaN where invalid
+    landmarks : (68, 2) float, pixels; NaN where unknown
+    pixels_per_mm : float
+        The scan camera's resolution (for the target pose).
+    config : RegistrationConfig, optional
+
+    Returns
+    -------
+    RegistrationResult
+    """
+    start_time = time.perf_counter()
+    c = config or RegistrationConfig()
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 3 or points.shape[2] != 3:
+        raise ValueError(f"points: expected shape (H, W, 3), got {points.shape}")
+    check_scan_units(points, model)
+    lm_ids, lm_targets = usable_landmarks(model, points, landmarks)
+    scan = Scan(points, border_px=c.border_px)
+    matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True,
+                        point_to_plane=c.point_to_plane)
+    k = min(c.prior_components, model.n_components)
+
+    fit = fit_model(model, lm_ids, lm_targets, lam=c.landmark_lambda_mm2, n_components=k)
+    all_ids = np.arange(model.n_vertices)
+    for _ in range(c.initial_fits):
+        current = fit.vertices(model)
+        targets, accepted, _ = scan.match(current, vertex_normals(current, model.triangles), matching)
+        if accepted.sum() >= 3:
+            fit = fit_model(model, all_ids[accepted], targets[accepted], lam=c.fit_lambda_mm2, n_components=k, init=fit)
+    start = fit.vertices(model)
+
+    system = NICPSystem(start, model.triangles)
+    vertices = start
+    diagnostics = []
+    accepted = np.zeros(model.n_vertices, dtype=bool)
+    distance = np.zeros(model.n_vertices)
+    lm_mask = np.zeros(model.n_vertices, dtype=bool)
+    lm_mask[lm_ids] = True
+    lm_target_full = np.zeros((model.n_vertices, 3))
+    lm_target_full[lm_ids] = lm_targets
+    for level, (alpha, beta) in enumerate(zip(c.stiffness, c.landmark_weight)):
+        for it in range(c.iterations_per_level):
+            normals = vertex_normals(vertices, model.triangles)
+            targets, accepted, distance = scan.match(vertices, normals, matching)
+            w2 = accepted.astype(float)
+            if c.prior:
+                if accepted.sum() >= 3:
+                    fit = fit_model(model, all_ids[accepted], targets[accepted], lam=c.fit_lambda_mm2, n_components=k,
+                                    init=fit, iterations=2)
+                filled = fit.vertices(model)
+                targets = np.where(accepted[:, None], targets, filled)
+                w2 = np.where(accepted, 1.0, c.fill_weight**2)
+            if beta > 0:
+                b2 = np.where(lm_mask, beta**2, 0.0)
+                merged = w2 + b2
+                targets = np.where(lm_mask[:, None], (w2[:, None] * targets + b2[:, None] * lm_target_full)
+                                   / np.maximum(merged, 1e-12)[:, None], targets)
+                w2 = merged
+            refactor = it == 0 and (level == 0 or c.refactor_each_level)
+            vertices = system.solve(alpha, w2, targets, refactor=refactor)
+            diagnostics.append({
+                "stiffness": alpha, "landmark_weight": beta, "accepted_fraction": float(accepted.mean()),
+                "residual_mm": float(np.mean(distance[accepted])) if accepted.any() else None,
+            })
+    # The final matches decide which vertices count as observed.
+    normals = vertex_normals(vertices, model.triangles)
+    targets, accepted, distance = scan.match(vertices, normals, matching)
+    target_fit = fit_model(model, all_ids, vertices, lam=c.target_lambda_mm2,
+                           n_components=c.target_components or None, init=fit)
+    fitted = target_fit.vertices(model)
+    return RegistrationResult(
+        vertices=vertices,
+        observed=accepted,
+        alpha=target_fit.alpha,
+        pose=target_fit.pose(pixels_per_mm),
+        fit=target_fit,
+        scan_residual_mm=float(np.mean(distance[accepted])) if accepted.any() else float("nan"),
+        target_rms_mm=float(np.sqrt(np.mean(np.sum((fitted - vertices) ** 2, axis=1)))),
+        start=start,
+        landmarks_used=len(lm_ids),
+        diagnostics=diagnostics,
+        factorisations=system.factorisations,
+        cg_iterations=system.cg_iterations,
+        seconds=time.perf_counter() - start_time,
+    )
