@@ -67,6 +67,20 @@ def _cmd_model(args):
     return 0
 
 
+def _cmd_register(args):
+    from .config import load_config
+
+    config = load_config(args.config)
+    from registration.batch import register_dataset
+
+    summary = register_dataset(args.data, args.out, model_path=args.model, config=config.registration,
+                               n_jobs=args.jobs, scheduler=args.scheduler)
+    print(json.dumps({k: v for k, v in summary.items() if k != "failures"}))
+    for failure in summary["failures"]:
+        print(f"failed: {failure['sample']}: {failure['error']}", file=sys.stderr)
+    return 1 if summary["failed"] else 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="d3dmm", description="Discriminative 3D Morphable Model fitting.")
     parser.add_argument("--version", action="version", version=f"d3dmm {__version__}")
@@ -85,6 +99,16 @@ def build_parser():
     p.add_argument("--previews", action="store_true", help="also write preview PNGs")
     p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
     p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("register", help="register the model onto every scan of a data set (regression targets)",
+                       description="Non-rigid ICP with a 3DMM prior: one target file per sample, resumable.")
+    _add_config(p)
+    p.add_argument("--data", required=True, metavar="DIR", help="data set directory (manifest.json, samples/)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
+    p.add_argument("--model", metavar="PATH", help="model file; default the data set's own model.npz")
+    p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
+    p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("model", help="describe or export a morphable model",
                        description="Build or load a model, print its summary, optionally save it as .npz.")
