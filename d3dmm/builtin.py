@@ -61,7 +61,7 @@ def _pca(data, n_components):
     return mean, vt[:keep].T.copy(), variances[:keep]
 
 
-def build_builtin_model(seed=0, n_identities=200, spacing_mm=1.8, n_components=None):
+def build_builtin_model(seed=0, n_identities=200, spacing_mm=1.93, n_components=None):
     """Build the default model from a procedural population.
 
     Parameters
@@ -70,7 +70,7 @@ def build_builtin_model(seed=0, n_identities=200, spacing_mm=1.8, n_components=N
     n_identities : int
         Population size; the model has at most ``n_identities - 1`` components.
     spacing_mm : float
-        Template vertex spacing (1.8 mm: about 6k vertices).
+        Template vertex spacing (1.93 mm: 5998 vertices).
     n_components : int, optional
         Shape components to keep (default all).
 
@@ -109,13 +109,13 @@ def build_builtin_model(seed=0, n_identities=200, spacing_mm=1.8, n_components=N
     )
 
 
-def builtin_key(seed=0, n_identities=200, spacing_mm=1.8, n_components=None):
+def builtin_key(seed=0, n_identities=200, spacing_mm=1.93, n_components=None):
     """A short stable name for one built-in model's settings."""
     desc = json.dumps([GENERATOR_VERSION, seed, n_identities, spacing_mm, n_components])
     return hashlib.sha1(desc.encode()).hexdigest()[:12]
 
 
-def builtin_model(seed=0, n_identities=200, spacing_mm=1.8, n_components=None, cache=True):
+def builtin_model(seed=0, n_identities=200, spacing_mm=1.93, n_components=None, cache=True):
     """The built-in model, loaded from the cache or built (a few seconds) and cached."""
     from .model_io import load_model_npz, save_model_npz
 

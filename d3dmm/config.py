@@ -38,7 +38,7 @@ class ModelConfig:
     regions: str = ""  # optional JSON region file
     seed: int = 0  # built-in model: population seed
     identities: int = 200  # built-in model: population size
-    spacing_mm: float = 1.8  # built-in model: vertex spacing (1.8 mm: about 6k vertices)
+    spacing_mm: float = 1.93  # built-in model: vertex spacing (1.93 mm: 6k vertices)
     components: int = 0  # shape components kept; 0 keeps all
 
     def validate(self, where):
@@ -93,10 +93,11 @@ class RegistrationConfig:
     landmark_lambda_mm2: float = 9.0  # prior weight of the landmark-only fit (landmark noise variance)
     fit_lambda_mm2: float = 1.0  # prior weight of the fits to correspondences
     initial_fits: int = 2  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
-    stiffness: list = field(default_factory=lambda: [8.0, 3.0, 1.2, 0.5])  # NICP stiffness per level
-    landmark_weight: list = field(default_factory=lambda: [3.0, 1.5, 0.5, 0.0])  # landmark weight per level
-    iterations_per_level: int = 3
+    stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.5])  # NICP stiffness per level
+    landmark_weight: list = field(default_factory=lambda: [1.5, 0.5, 0.0])  # landmark weight per level
+    iterations_per_level: int = 2
     refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
+    cg_tolerance: float = 1e-3  # relative residual at which a step's conjugate gradients stop
     fill_weight: float = 1.0  # weight of a model-filled target relative to an observed one
     max_distance_mm: float = 10.0  # reject matches farther than this
     max_normal_angle_deg: float = 45.0  # reject matches whose normals differ more
@@ -109,7 +110,8 @@ class RegistrationConfig:
         if len(self.stiffness) == 0 or len(self.stiffness) != len(self.landmark_weight):
             raise ValueError(f"{where} stiffness and landmark_weight: expected lists of the same non-zero length, "
                              f"got {len(self.stiffness)} and {len(self.landmark_weight)}")
-        for key in ("prior_components", "iterations_per_level", "max_distance_mm", "max_normal_angle_deg"):
+        for key in ("prior_components", "iterations_per_level", "max_distance_mm", "max_normal_angle_deg",
+                    "cg_tolerance"):
             _positive(where, key, getattr(self, key))
         for key in ("landmark_lambda_mm2", "fit_lambda_mm2", "fill_weight", "target_lambda_mm2", "border_px",
                     "initial_fits", "target_components"):

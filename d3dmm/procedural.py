@@ -88,13 +88,13 @@ def _inside(uv, margin=0.0):
     return du**2 + dv**2 <= 1.0
 
 
-def make_template(spacing_mm=1.8):
+def make_template(spacing_mm=1.93):
     """Triangulate the face domain with vertices ``spacing_mm`` apart.
 
     Parameters
     ----------
     spacing_mm : float
-        Vertex spacing; 1.8 mm gives about 6k vertices, 1.4 mm about 10k.
+        Vertex spacing; 1.93 mm gives 5998 vertices, 1.4 mm about 11k.
 
     Returns
     -------

@@ -65,6 +65,20 @@ def similarity(source, target, weights=None, allow_scale=True):
     return scale, rotation, mu_t - scale * rotation @ mu_s
 
 
+def _gram(model, ids, basis, w3, k, uniform):
+    """``B_ids^T W B_ids``. The whole basis is orthonormal (its Gram matrix is I), so with
+    uniform weights and most vertices present, I minus the absent vertices' part is cheaper."""
+    n = model.n_vertices
+    present = np.zeros(n, dtype=bool)
+    present[ids] = True
+    if uniform and len(ids) > n // 2 and present.sum() == len(ids):
+        absent = np.flatnonzero(~present)
+        rows = (3 * absent[:, None] + np.arange(3)).reshape(-1)
+        rest = model.basis[rows, :k]
+        return np.eye(k) - rest.T @ rest
+    return basis.T @ (basis * w3[:, None])
+
+
 def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, iterations=4, init=None,
               allow_scale=True):
     """Fit shape and similarity pose to target points of some vertices.
@@ -98,7 +112,7 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
     basis = model.basis[rows, :k]
     mean = model.mean[ids]
     w3 = np.repeat(w, 3)
-    gram = basis.T @ (basis * w3[:, None])
+    gram = _gram(model, ids, basis, w3, k, uniform=weights is None)
     prior = lam / model.variances[:k]
     alpha = np.zeros(k)
     if init is not None:

@@ -17,6 +17,8 @@ linear and translational parts.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -27,6 +29,54 @@ def mesh_edges(triangles):
     e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
     e.sort(axis=1)
     return np.unique(e, axis=0)
+
+
+class _Pattern:
+    """The normal matrix's sparsity pattern for one mesh topology (computed once, cached)."""
+
+    def __init__(self, n, triangles, gamma):
+        edges = mesh_edges(triangles)
+        m = len(edges)
+        incidence = sp.coo_matrix(
+            (np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)], np.r_[edges[:, 0], edges[:, 1]])),
+            shape=(m, n),
+        ).tocsr()
+        laplacian = (incidence.T @ incidence).tocoo()
+        g2 = np.array([1.0, 1.0, 1.0, gamma**2])
+        # Stiffness entries: L[i, j] * g2[c] at (4i + c, 4j + c).
+        c = np.arange(4)
+        s_rows = (4 * laplacian.row[:, None] + c).reshape(-1)
+        s_cols = (4 * laplacian.col[:, None] + c).reshape(-1)
+        self.s_vals = (laplacian.data[:, None] * g2).reshape(-1)
+        # Data entries: dense 4 x 4 blocks on the diagonal.
+        a, b = np.meshgrid(c, c, indexing="ij")
+        d_rows = (4 * np.arange(n)[:, None] + a.reshape(-1)).reshape(-1)
+        d_cols = (4 * np.arange(n)[:, None] + b.reshape(-1)).reshape(-1)
+        size = 4 * n
+        # The union pattern in CSC order, and where each term's entries land in it.
+        s_keys = s_cols.astype(np.int64) * size + s_rows
+        d_keys = d_cols.astype(np.int64) * size + d_rows
+        keys = np.unique(np.concatenate([s_keys, d_keys]))
+        self.s_pos = np.searchsorted(keys, s_keys)
+        self.d_pos = np.searchsorted(keys, d_keys)
+        self.indices = (keys % size).astype(np.int32)
+        cols = keys // size
+        self.indptr = np.searchsorted(cols, np.arange(size + 1)).astype(np.int32)
+        self.edges = edges
+        self.nnz = len(keys)
+        self.size = size
+
+
+_PATTERNS = {}
+
+
+def _pattern(n, triangles, gamma):
+    key = (n, float(gamma), hashlib.sha1(np.ascontiguousarray(triangles, dtype=np.int64).tobytes()).hexdigest())
+    if key not in _PATTERNS:
+        if len(_PATTERNS) > 4:
+            _PATTERNS.clear()
+        _PATTERNS[key] = _Pattern(n, triangles, gamma)
+    return _PATTERNS[key]
 
 
 class NICPSystem:
@@ -51,37 +101,12 @@ class NICPSystem:
         self.unit = float(scale_mm or np.sqrt(np.mean(np.sum((vertices - self.centre) ** 2, axis=1))))
         v = (vertices - self.centre) / self.unit
         self.vh = np.column_stack([v, np.ones(n)])  # (n, 4)
-        edges = mesh_edges(triangles)
-        self.edges = edges
-        m = len(edges)
-        incidence = sp.coo_matrix(
-            (np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)], np.r_[edges[:, 0], edges[:, 1]])),
-            shape=(m, n),
-        ).tocsr()
-        laplacian = (incidence.T @ incidence).tocoo()
-        g2 = np.array([1.0, 1.0, 1.0, gamma**2])
-        # Stiffness entries: L[i, j] * g2[c] at (4i + c, 4j + c).
-        c = np.arange(4)
-        s_rows = (4 * laplacian.row[:, None] + c).reshape(-1)
-        s_cols = (4 * laplacian.col[:, None] + c).reshape(-1)
-        self._s_vals = (laplacian.data[:, None] * g2).reshape(-1)
-        # Data entries: dense 4 x 4 blocks on the diagonal.
-        a, b = np.meshgrid(c, c, indexing="ij")
-        d_rows = (4 * np.arange(n)[:, None] + a.reshape(-1)).reshape(-1)
-        d_cols = (4 * np.arange(n)[:, None] + b.reshape(-1)).reshape(-1)
+        pattern = _pattern(n, triangles, gamma)
+        self.edges = pattern.edges
+        self._s_pos, self._d_pos, self._s_vals = pattern.s_pos, pattern.d_pos, pattern.s_vals
+        self.indices, self.indptr = pattern.indices, pattern.indptr
+        self.nnz, self.size = pattern.nnz, pattern.size
         self._outer = (self.vh[:, :, None] * self.vh[:, None, :]).reshape(n, 16)
-        size = 4 * n
-        # The union pattern in CSC order, and where each term's entries land in it.
-        s_keys = s_cols.astype(np.int64) * size + s_rows
-        d_keys = d_cols.astype(np.int64) * size + d_rows
-        keys = np.unique(np.concatenate([s_keys, d_keys]))
-        self._s_pos = np.searchsorted(keys, s_keys)
-        self._d_pos = np.searchsorted(keys, d_keys)
-        self.indices = (keys % size).astype(np.int32)
-        cols = keys // size
-        self.indptr = np.searchsorted(cols, np.arange(size + 1)).astype(np.int32)
-        self.nnz = len(keys)
-        self.size = size
         self.factorisations = 0
         self.cg_iterations = 0
         self._factor = None
@@ -109,18 +134,20 @@ class NICPSystem:
 
     def factor(self, alpha, weights2):
         """Cholesky-factor the normal matrix (cholespy reads its lower triangle)."""
-        from cholespy import CholeskySolverD, MatrixType
+        from cholespy import CholeskySolverF, MatrixType
 
         lower = sp.tril(self.matrix(alpha, weights2)).tocsc()
         lower.sort_indices()
-        self._factor = CholeskySolverD(self.size, lower.indptr.astype(np.int32), lower.indices.astype(np.int32),
-                                       lower.data, MatrixType.CSC)
+        # Single precision: the factor only preconditions CG (and starts it), and float32
+        # factors and solves faster; the iterations themselves run in float64.
+        self._factor = CholeskySolverF(self.size, lower.indptr.astype(np.int32), lower.indices.astype(np.int32),
+                                       lower.data.astype(np.float32), MatrixType.CSC)
         self.factorisations += 1
 
     def _precondition(self, r):
-        out = np.zeros_like(r)
-        self._factor.solve(np.ascontiguousarray(r), out)
-        return out
+        out = np.zeros(r.shape, dtype=np.float32)
+        self._factor.solve(np.ascontiguousarray(r, dtype=np.float32), out)
+        return out.astype(np.float64)
 
     def solve(self, alpha, weights2, targets, refactor=False, rtol=1e-4, max_cg=30):
         """One step: the transforms minimising the cost, as deformed vertices ``(n, 3)``, mm.
@@ -132,21 +159,21 @@ class NICPSystem:
         makes a new factor for this system.
         """
         b = np.ascontiguousarray(self.rhs(weights2, targets))
-        if refactor or getattr(self, "_factor", None) is None:
+        a = self.matrix(alpha, weights2).tocsr()
+        if refactor or self._factor is None:
             self.factor(alpha, weights2)
-            x = self._precondition(b)
-        else:
-            a = self.matrix(alpha, weights2).tocsr()
-            x, converged = self._pcg(a, b, rtol, max_cg)
-            if not converged:
-                self.factor(alpha, weights2)
-                x = self._precondition(b)
+            self._x = None
+        x, converged = self._pcg(a, b, rtol, max_cg)
+        if not converged:
+            self.factor(alpha, weights2)
+            self._x = None
+            x, _ = self._pcg(a, b, rtol, max_cg)
         self._x = x
         return self.apply(x)
 
     def _pcg(self, a, b, rtol, max_iter):
         """Conjugate gradients on the three right-hand sides at once, preconditioned by the factor."""
-        x = self._x.copy() if getattr(self, "_x", None) is not None else self._precondition(b)
+        x = self._x.copy() if self._x is not None else self._precondition(b)
         r = b - a @ x
         norm_b = np.maximum(np.linalg.norm(b, axis=0), 1e-300)
         if (np.linalg.norm(r, axis=0) / norm_b).max() < rtol:

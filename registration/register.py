@@ -173,7 +173,7 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
                                    / np.maximum(merged, 1e-12)[:, None], targets)
                 w2 = merged
             refactor = it == 0 and (level == 0 or c.refactor_each_level)
-            vertices = system.solve(alpha, w2, targets, refactor=refactor)
+            vertices = system.solve(alpha, w2, targets, refactor=refactor, rtol=c.cg_tolerance)
             diagnostics.append({
                 "stiffness": alpha, "landmark_weight": beta, "accepted_fraction": float(accepted.mean()),
                 "residual_mm": float(np.mean(distance[accepted])) if accepted.any() else None,
