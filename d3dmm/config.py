@@ -103,6 +103,7 @@ class RegistrationConfig:
     max_normal_angle_deg: float = 45.0  # reject matches whose normals differ more
     border_px: int = 2  # scan pixels this close to a hole or the outline are border
     point_to_plane: bool = True  # pull vertices onto the scan's tangent plane (no sliding along it)
+    fit_point_to_plane: bool = True  # the same for the 3DMM fits to the matches
     target_components: int = 0  # components of the equation-16 target fit (0: all)
     target_lambda_mm2: float = 0.1  # prior weight of the target fit
 

@@ -134,13 +134,15 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
     scan = Scan(points, border_px=c.border_px)
     matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True,
                         point_to_plane=c.point_to_plane)
+    fit_matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True,
+                            point_to_plane=c.fit_point_to_plane)
     k = min(c.prior_components, model.n_components)
 
     fit = fit_model(model, lm_ids, lm_targets, lam=c.landmark_lambda_mm2, n_components=k)
     all_ids = np.arange(model.n_vertices)
     for _ in range(c.initial_fits):
         current = fit.vertices(model)
-        targets, accepted, _ = scan.match(current, vertex_normals(current, model.triangles), matching)
+        targets, accepted, _ = scan.match(current, vertex_normals(current, model.triangles), fit_matching)
         if accepted.sum() >= 3:
             fit = fit_model(model, all_ids[accepted], targets[accepted], lam=c.fit_lambda_mm2, n_components=k, init=fit)
     start = fit.vertices(model)
@@ -160,9 +162,12 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
             targets, accepted, distance = scan.match(vertices, normals, matching)
             w2 = accepted.astype(float)
             if c.prior:
+                fit_targets = targets
+                if c.fit_point_to_plane != c.point_to_plane:
+                    fit_targets, _, _ = scan.match(vertices, normals, fit_matching)
                 if accepted.sum() >= 3:
-                    fit = fit_model(model, all_ids[accepted], targets[accepted], lam=c.fit_lambda_mm2, n_components=k,
-                                    init=fit, iterations=2)
+                    fit = fit_model(model, all_ids[accepted], fit_targets[accepted], lam=c.fit_lambda_mm2,
+                                    n_components=k, init=fit, iterations=2)
                 filled = fit.vertices(model)
                 targets = np.where(accepted[:, None], targets, filled)
                 w2 = np.where(accepted, 1.0, c.fill_weight**2)
