@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from d3dmm.pose import WeakPerspectivePose
-from d3dmm.rotation import matrix_to_rotvec
+from d3dmm.rotation import matrix_to_rotvec, rotvec_to_matrix
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,9 +79,23 @@ def _gram(model, ids, basis, w3, k, uniform):
     return basis.T @ (basis * w3[:, None])
 
 
-def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, iterations=4, init=None,
+def _skew_columns(x):
+    """(m, 3, 3): for each point x, the Jacobian of ``w cross x`` with respect to w, i.e. ``-[x]_x``."""
+    out = np.zeros((len(x), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = x[:, 2], -x[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = -x[:, 2], x[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = x[:, 1], -x[:, 0]
+    return out
+
+
+def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, iterations=5, init=None,
               allow_scale=True):
     """Fit shape and similarity pose to target points of some vertices.
+
+    Gauss-Newton on shape and pose together, with residuals taken in the model frame
+    (where the shape's Jacobian is the constant basis, so its Gram matrix is computed
+    once); alternating pose and shape instead converges far too slowly, because shape
+    components and pose are correlated.
 
     Parameters
     ----------
@@ -95,8 +109,10 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
     n_components : int, optional
         Shape components fitted (default all).
     iterations : int
-        Pose/shape alternations.
+        Gauss-Newton steps.
     init : ModelFit, optional
+        Start (default: the mean shape placed by a similarity).
+    allow_scale : bool
 
     Returns
     -------
@@ -118,13 +134,30 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
     if init is not None:
         m = min(k, len(init.alpha))
         alpha[:m] = init.alpha[:m]
+    s, rot, t = similarity(mean + (basis @ alpha).reshape(-1, 3), targets, w, allow_scale)
+    n_pose = 7 if allow_scale else 6
     for _ in range(iterations):
-        shape = mean + (basis @ alpha).reshape(-1, 3)
-        s, rot, t = similarity(shape, targets, w, allow_scale)
+        x = mean + (basis @ alpha).reshape(-1, 3)
         local = ((targets - t) @ rot) / s  # targets in the model frame
-        rhs = basis.T @ (w3 * (local - mean).reshape(-1))
-        # The data term is in model mm; scaling it by s^2 keeps lam in camera mm^2.
-        alpha = np.linalg.solve(gram + np.diag(prior / s**2), rhs)
-    shape = mean + (basis @ alpha).reshape(-1, 3)
-    s, rot, t = similarity(shape, targets, w, allow_scale)
-    return ModelFit(alpha=alpha, scale=s, rotation=rot, translation=t)
+        r = (local - x).reshape(-1)
+        pose_j = np.concatenate([_skew_columns(x), np.broadcast_to(np.eye(3), (len(x), 3, 3))], axis=2)
+        if allow_scale:
+            pose_j = np.concatenate([pose_j, x[:, :, None]], axis=2)
+        pose_j = pose_j.reshape(-1, n_pose)
+        wp = pose_j * w3[:, None]
+        h = np.zeros((k + n_pose, k + n_pose))
+        # The data term is in model mm; dividing the prior by s^2 keeps lam in camera mm^2.
+        h[:k, :k] = gram + np.diag(prior / s**2)
+        h[:k, k:] = basis.T @ wp
+        h[k:, :k] = h[:k, k:].T
+        h[k:, k:] = pose_j.T @ wp
+        g = np.concatenate([basis.T @ (w3 * r) - prior / s**2 * alpha, wp.T @ r])
+        step = np.linalg.solve(h, g)
+        alpha = alpha + step[:k]
+        omega, tau = step[k : k + 3], step[k + 3 : k + 6]
+        sigma = step[k + 6] if allow_scale else 0.0
+        # x_new = exp(sigma) (I + [omega]x) x + tau in the model frame, mapped back to the camera.
+        t = t + s * rot @ tau
+        rot = rot @ rotvec_to_matrix(omega)
+        s = s * np.exp(sigma)
+    return ModelFit(alpha=alpha, scale=float(s), rotation=rot, translation=t)

@@ -7,12 +7,14 @@ import numpy as np
 from d3dmm.landmarks import N_LANDMARKS
 
 
-def lift_landmarks(points, landmarks, window=1, min_valid=5):
+def lift_landmarks(points, landmarks, window=1, min_valid=5, spike_mm=5.0):
     """3D scan points under 2D landmarks.
 
-    A landmark takes the median of the valid points in the ``(2 window + 1)^2``
-    pixels round it (robust to a spike); one that falls in a hole (fewer than
-    ``min_valid`` valid pixels there) or outside the image is dropped, not invented.
+    A landmark whose four surrounding pixels are valid and agree within ``spike_mm``
+    takes their bilinear interpolation at its sub-pixel position; otherwise the median
+    of the valid points in the ``(2 window + 1)^2`` pixels round it (robust to a
+    spike). One that falls in a hole (fewer than ``min_valid`` valid pixels there) or
+    outside the image is dropped, not invented.
 
     Parameters
     ----------
@@ -34,6 +36,15 @@ def lift_landmarks(points, landmarks, window=1, min_valid=5):
         c, r = int(round(x)), int(round(y))
         if not (0 <= r < h and 0 <= c < w):
             continue
+        c0, r0 = int(np.floor(x)), int(np.floor(y))
+        if 0 <= r0 < h - 1 and 0 <= c0 < w - 1:
+            quad = points[r0 : r0 + 2, c0 : c0 + 2]
+            if np.isfinite(quad).all() and np.ptp(quad[..., 2]) < spike_mm:
+                fx, fy = x - c0, y - r0
+                top = quad[0, 0] * (1 - fx) + quad[0, 1] * fx
+                bottom = quad[1, 0] * (1 - fx) + quad[1, 1] * fx
+                out[k] = top * (1 - fy) + bottom * fy
+                continue
         patch = points[max(r - window, 0) : r + window + 1, max(c - window, 0) : c + window + 1].reshape(-1, 3)
         patch = patch[np.isfinite(patch[:, 2])]
         if len(patch) >= min_valid:

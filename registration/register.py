@@ -169,6 +169,11 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
                     fit = fit_model(model, all_ids[accepted], fit_targets[accepted], lam=c.fit_lambda_mm2,
                                     n_components=k, init=fit, iterations=2)
                 filled = fit.vertices(model)
+                if c.point_to_plane:
+                    # Pull toward the fitted surface along its normal only: the model supplies
+                    # the missing shape, stiffness keeps the tangential placement.
+                    fn = vertex_normals(filled, model.triangles)
+                    filled = vertices + np.sum((filled - vertices) * fn, axis=1)[:, None] * fn
                 targets = np.where(accepted[:, None], targets, filled)
                 w2 = np.where(accepted, 1.0, c.fill_weight**2)
             if beta > 0:
