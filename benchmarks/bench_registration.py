@@ -1,0 +1,184 @@
+"""Registration accuracy, the prior's worth, speed against trimesh, and scaling.
+
+On synthetic scans with complete ground truth (the foundation's typical defects, and a
+``hard_`` setting with 30-40% of the face missing). A vertex is "in a hole" when its
+true position has no valid scan point within 1.5 mm. Prints one JSON object as its
+last line (keys in README.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_limits
+
+from d3dmm.builtin import builtin_model
+from d3dmm.config import Config, RegistrationConfig
+from d3dmm.metrics import fitted_depth, outline_band, region_masks, rmse
+from d3dmm.render import set_raycast_threads
+from d3dmm.sample import load_sample
+from registration.batch import register_dataset
+from registration.register import register, usable_landmarks
+from training.synth import synthesize
+
+HOLE_MM = 1.5
+
+
+def make_data(out, identities, defects, seed):
+    c = Config()
+    c.data.identities, c.data.samples_per_identity, c.data.defects, c.data.seed = identities, 1, defects, seed
+    synthesize(c, out, model=builtin_model(), progress=False)
+    return sorted((Path(out) / "samples").glob("*.npz"))
+
+
+def holes_of(sample):
+    valid = sample.points[np.isfinite(sample.points[..., 2])]
+    d, _ = cKDTree(valid).query(sample.vertices)
+    return d > HOLE_MM
+
+
+def accuracy(model, sample, vertices, holes):
+    truth = trimesh.Trimesh(sample.vertices, model.triangles, process=False)
+    _, surface, _ = trimesh.proximity.closest_point(truth, vertices)
+    corr = np.linalg.norm(vertices - sample.vertices, axis=1)
+    return {
+        "observed_mm": float(surface[~holes].mean()), "holes_mm": float(surface[holes].mean()),
+        "correspondence_mm": float(corr.mean()), "holes_correspondence_mm": float(corr[holes].mean()),
+    }
+
+
+def target_rmse(model, sample, fit):
+    shape = sample.points.shape[:2]
+    masks = region_masks(sample.vertices, model.triangles, model.regions, shape, sample.pixels_per_mm)
+    complete = np.isfinite(sample.depth_complete)
+    depth, _ = fitted_depth(fit.vertices(model), model.triangles, shape, sample.pixels_per_mm)
+    face = masks["face"] & complete
+    interior = face & ~outline_band(masks["surface"], 5)
+    return {
+        "target_rmse_face_mm": rmse(depth, sample.depth_complete, face),
+        "target_rmse_face_interior_mm": rmse(depth, sample.depth_complete, interior),
+        "target_rmse_facial_component_mm": rmse(depth, sample.depth_complete, masks["facial_component"] & complete),
+    }
+
+
+def scan_mesh(points, max_edge_mm=4.0):
+    """The scan as a mesh: two triangles per 2 x 2 block of valid pixels, none across depth jumps."""
+    h, w = points.shape[:2]
+    valid = np.isfinite(points).all(axis=-1)
+    idx = np.arange(h * w).reshape(h, w)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    va, vb, vc, vd = valid[:-1, :-1], valid[:-1, 1:], valid[1:, :-1], valid[1:, 1:]
+    t1, t2 = va & vb & vc, vb & vc & vd
+    faces = np.concatenate([np.stack([a[t1], c[t1], b[t1]], 1), np.stack([b[t2], c[t2], d[t2]], 1)])
+    flat = np.nan_to_num(points.reshape(-1, 3))
+    p = flat[faces]
+    faces = faces[np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1) <= max_edge_mm]
+    mesh = trimesh.Trimesh(flat, faces, process=False)
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def mean_of(rows):
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def single_core():
+    """Pin to one CPU and one thread everywhere (restored by the caller)."""
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(old)})
+    set_raycast_threads(1)
+    return old
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="fewer scans, one trimesh run (under 5 minutes)")
+    args = parser.parse_args()
+    n_scans, n_hard, n_trimesh, n_scaling = (6, 3, 1, 8) if args.quick else (20, 10, 3, 24)
+    model = builtin_model()
+    default = RegistrationConfig()
+    landmark_start = RegistrationConfig(initial_fits=0)
+    plain = RegistrationConfig(initial_fits=0, prior=False)
+    out = {"n_scans": n_scans, "n_vertices": model.n_vertices}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        files = make_data(tmp / "typical", n_scans, "typical", 11)
+        hard_files = make_data(tmp / "hard", n_hard, "hard", 12)
+        old_affinity = single_core()
+        with threadpool_limits(limits=1):
+            for prefix, group in (("", files), ("hard_", hard_files)):
+                rows, start_rows, prior_rows, plain_rows, lm_start_rows, targets, times = [], [], [], [], [], [], []
+                for f in group:
+                    s = load_sample(f)
+                    holes = holes_of(s)
+                    t = time.perf_counter()
+                    r = register(model, s.points, s.landmarks, s.pixels_per_mm, default)
+                    times.append(time.perf_counter() - t)
+                    rows.append(accuracy(model, s, r.vertices, holes))
+                    start_rows.append(accuracy(model, s, r.start, holes))
+                    targets.append(target_rmse(model, s, r.fit))
+                    rp = register(model, s.points, s.landmarks, s.pixels_per_mm, landmark_start)
+                    rn = register(model, s.points, s.landmarks, s.pixels_per_mm, plain)
+                    prior_rows.append(accuracy(model, s, rp.vertices, holes))
+                    plain_rows.append(accuracy(model, s, rn.vertices, holes))
+                    lm_start_rows.append(accuracy(model, s, rp.start, holes))
+                    out.setdefault(prefix + "invalid_fraction", []).append(s.meta["invalid_fraction"])
+                out[prefix + "invalid_fraction"] = float(np.mean(out[prefix + "invalid_fraction"]))
+                for key, value in mean_of(rows).items():
+                    out[prefix + key] = value
+                out[prefix + "holes_correspondence_mm_prior"] = mean_of(prior_rows)["holes_correspondence_mm"]
+                out[prefix + "holes_correspondence_mm_plain_nicp"] = mean_of(plain_rows)["holes_correspondence_mm"]
+                out[prefix + "holes_correspondence_mm_landmark_start"] = mean_of(lm_start_rows)["holes_correspondence_mm"]
+                out[prefix + "correspondence_mm_start"] = mean_of(start_rows)["correspondence_mm"]
+                out[prefix + "holes_correspondence_mm_start"] = mean_of(start_rows)["holes_correspondence_mm"]
+                out[prefix + "observed_mm_start"] = mean_of(start_rows)["observed_mm"]
+                for key, value in mean_of(targets).items():
+                    out[prefix + key] = value
+                if not prefix:
+                    out["s_per_scan"] = float(np.median(times))
+            # trimesh on the same scan mesh, landmarks and start.
+            tm_rows, tm_times = [], []
+            for f in files[:n_trimesh]:
+                s = load_sample(f)
+                holes = holes_of(s)
+                r = register(model, s.points, s.landmarks, s.pixels_per_mm, default)
+                ids, lifted = usable_landmarks(model, s.points, s.landmarks)
+                source = trimesh.Trimesh(r.start, model.triangles, process=False)
+                target = scan_mesh(s.points)
+                t = time.perf_counter()
+                moved = trimesh.registration.nricp_amberg(source, target, source_landmarks=ids, target_positions=lifted)
+                tm_times.append(time.perf_counter() - t)
+                tm_rows.append(accuracy(model, s, moved, holes))
+            tm = mean_of(tm_rows)
+            out["trimesh_s_per_scan"] = float(np.median(tm_times))
+            out["trimesh_observed_mm"] = tm["observed_mm"]
+            out["trimesh_correspondence_mm"] = tm["correspondence_mm"]
+            out["trimesh_holes_correspondence_mm"] = tm["holes_correspondence_mm"]
+            out["speedup_vs_trimesh"] = out["trimesh_s_per_scan"] / out["s_per_scan"]
+        os.sched_setaffinity(0, old_affinity)
+        set_raycast_threads(0)
+        # Throughput on 1 and 2 workers, side by side on the same scans.
+        scale_files = make_data(tmp / "scaling", n_scaling, "typical", 13)
+        rates = {}
+        for jobs in (1, 2):
+            t = time.perf_counter()
+            summary = register_dataset(tmp / "scaling", tmp / f"targets{jobs}", n_jobs=jobs, progress=False)
+            rates[jobs] = summary["registered"] / (time.perf_counter() - t)
+        out["speedup_2_workers"] = rates[2] / rates[1]
+        out["scans_per_s_2_workers"] = rates[2]
+        del scale_files
+    out["correspondence_ratio_vs_trimesh"] = out["correspondence_mm"] / out["trimesh_correspondence_mm"]
+    out["prior_over_plain_holes"] = out["holes_correspondence_mm_prior"] / out["holes_correspondence_mm_plain_nicp"]
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))
+
+
+if __name__ == "__main__":
+    main()
