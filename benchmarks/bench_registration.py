@@ -145,11 +145,12 @@ def main():
                 if not prefix:
                     out["s_per_scan"] = float(np.median(times))
             # trimesh on the same scan mesh, landmarks and start.
-            tm_rows, tm_times = [], []
+            tm_rows, tm_times, ours_rows = [], [], []
             for f in files[:n_trimesh]:
                 s = load_sample(f)
                 holes = holes_of(s)
                 r = register(model, s.points, s.landmarks, s.pixels_per_mm, default)
+                ours_rows.append(accuracy(model, s, r.vertices, holes))
                 ids, lifted = usable_landmarks(model, s.points, s.landmarks)
                 source = trimesh.Trimesh(r.start, model.triangles, process=False)
                 target = scan_mesh(s.points)
@@ -162,20 +163,31 @@ def main():
             out["trimesh_observed_mm"] = tm["observed_mm"]
             out["trimesh_correspondence_mm"] = tm["correspondence_mm"]
             out["trimesh_holes_correspondence_mm"] = tm["holes_correspondence_mm"]
+            ours = mean_of(ours_rows)
+            # Ratios on the very scans trimesh ran on.
+            out["correspondence_ratio_vs_trimesh"] = ours["correspondence_mm"] / tm["correspondence_mm"]
+            out["holes_correspondence_ratio_vs_trimesh"] = ours["holes_correspondence_mm"] / tm["holes_correspondence_mm"]
             out["speedup_vs_trimesh"] = out["trimesh_s_per_scan"] / out["s_per_scan"]
         os.sched_setaffinity(0, old_affinity)
         set_raycast_threads(0)
-        # Throughput on 1 and 2 workers, side by side on the same scans.
-        scale_files = make_data(tmp / "scaling", n_scaling, "typical", 13)
+        # Throughput on 1 worker (one core) and 2 workers, on the same scans. The workers
+        # are started (and load the model) on a warm-up batch first, so start-up is not timed.
+        make_data(tmp / "scaling", n_scaling, "typical", 13)
+        register_dataset(tmp / "scaling", tmp / "warmup", n_jobs=2, progress=False)
         rates = {}
         for jobs in (1, 2):
+            if jobs == 1:
+                old_affinity = single_core()
             t = time.perf_counter()
-            summary = register_dataset(tmp / "scaling", tmp / f"targets{jobs}", n_jobs=jobs, progress=False)
+            with threadpool_limits(limits=1):
+                summary = register_dataset(tmp / "scaling", tmp / f"targets{jobs}", n_jobs=jobs, progress=False)
             rates[jobs] = summary["registered"] / (time.perf_counter() - t)
+            if jobs == 1:
+                os.sched_setaffinity(0, old_affinity)
+                set_raycast_threads(0)
         out["speedup_2_workers"] = rates[2] / rates[1]
+        out["scans_per_s_1_worker"] = rates[1]
         out["scans_per_s_2_workers"] = rates[2]
-        del scale_files
-    out["correspondence_ratio_vs_trimesh"] = out["correspondence_mm"] / out["trimesh_correspondence_mm"]
     out["prior_over_plain_holes"] = out["holes_correspondence_mm_prior"] / out["holes_correspondence_mm_plain_nicp"]
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))
 

@@ -99,6 +99,7 @@ class RegistrationConfig:
     refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
     cg_tolerance: float = 1e-3  # relative residual at which a step's conjugate gradients stop
     fill_weight: float = 1.0  # weight of a model-filled target relative to an observed one
+    fill_along_normal: bool = True  # a filled vertex moves to the fitted surface along its normal only
     max_distance_mm: float = 10.0  # reject matches farther than this
     max_normal_angle_deg: float = 45.0  # reject matches whose normals differ more
     border_px: int = 2  # scan pixels this close to a hole or the outline are border

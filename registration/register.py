@@ -169,7 +169,7 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
                     fit = fit_model(model, all_ids[accepted], fit_targets[accepted], lam=c.fit_lambda_mm2,
                                     n_components=k, init=fit, iterations=2)
                 filled = fit.vertices(model)
-                if c.point_to_plane:
+                if c.fill_along_normal:
                     # Pull toward the fitted surface along its normal only: the model supplies
                     # the missing shape, stiffness keeps the tangential placement.
                     fn = vertex_normals(filled, model.triangles)

@@ -13,7 +13,7 @@ def test_version():
     assert out.stdout.strip() == f"d3dmm {__version__}"
 
 
-@pytest.mark.parametrize("command", ["synth", "model"])
+@pytest.mark.parametrize("command", ["synth", "model", "register"])
 def test_subcommand_help(command, capsys):
     with pytest.raises(SystemExit) as info:
         main([command, "--help"])
@@ -46,3 +46,21 @@ def test_model_export(tmp_path, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["landmarks_defined"] == 68 and info["n_components"] <= 9
     assert main(["model", "--model", str(tmp_path / "m.npz")]) == 0
+
+
+def test_register_command(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("[model]\nidentities = 20\nspacing_mm = 3.0\n[data]\nheight = 240\nwidth = 320\npixels_per_mm = 0.9\n"
+                      "[registration]\nstiffness = [2.0, 0.5]\nlandmark_weight = [1.0, 0.0]\n")
+    assert main(["synth", "--config", str(config), "--out", str(tmp_path / "ds"), "--identities", "2",
+                 "--samples-per-identity", "1"]) == 0
+    capsys.readouterr()
+    assert main(["register", "--config", str(config), "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "t")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["registered"] == 2 and summary["failed"] == 0
+    assert len(list((tmp_path / "t" / "targets").glob("*.npz"))) == 2
+
+
+def test_register_refuses_a_directory_without_manifest(tmp_path, capsys):
+    assert main(["register", "--data", str(tmp_path), "--out", str(tmp_path / "t")]) == 2
+    assert "manifest.json: no such file" in capsys.readouterr().err
