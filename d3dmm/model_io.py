@@ -320,6 +320,22 @@ def load_bfm2017(path, landmarks, regions=None):
     )
 
 
+_PROCESS_MODELS = {}
+
+
+def cached_model(path):
+    """``load_model(path)``, read once per process: batch workers get a path, not the model.
+
+    The file's size and modification time are part of the key, so a rewritten file is read again.
+    """
+    stat = Path(path).stat()
+    key = (str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+    if key not in _PROCESS_MODELS:
+        _PROCESS_MODELS.clear()
+        _PROCESS_MODELS[key] = load_model(path)
+    return _PROCESS_MODELS[key]
+
+
 def load_model(path=None, landmarks=None, regions=None):
     """Load a model by file type: ``None`` or ``"builtin"``, ``.npz``, ``.mat`` (BFM 2009), ``.h5`` (BFM 2017)."""
     if path is None or str(path) == "builtin":

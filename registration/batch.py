@@ -20,23 +20,11 @@ from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
 from d3dmm.fileio import write_json
-from d3dmm.model_io import load_model
+from d3dmm.model_io import cached_model, load_model
 from d3dmm.sample import load_sample
 from d3dmm.targets import Target, save_target
 
 from .register import register
-
-_WORKER_MODELS = {}
-
-
-def _model(path):
-    # Each worker reads the model once.
-    key = str(path)
-    if key not in _WORKER_MODELS:
-        _WORKER_MODELS.clear()
-        _WORKER_MODELS[key] = load_model(path)
-    return _WORKER_MODELS[key]
-
 
 def read_manifest(data_dir):
     """The data set's manifest; a missing or malformed one is a ``ValueError`` naming it."""
@@ -61,7 +49,7 @@ def register_one(model_path, sample_path, out_path, config_dict, single_thread=F
     start = time.perf_counter()
     try:
         with threadpool_limits(limits=1) if single_thread else nullcontext():
-            model = _model(model_path)
+            model = cached_model(model_path)
             sample = load_sample(sample_path)
             result = register(model, sample.points, sample.landmarks, sample.pixels_per_mm,
                               RegistrationConfig(**config_dict))

@@ -7,7 +7,7 @@ import trimesh
 from d3dmm.config import Config, RegistrationConfig
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.render import MeshRenderer
-from d3dmm.sample import load_sample, save_sample
+from d3dmm.sample import load_sample
 from d3dmm.targets import load_target
 from registration.batch import register_dataset
 from registration.fit import fit_model

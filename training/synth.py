@@ -20,7 +20,7 @@ from threadpoolctl import threadpool_limits
 
 from d3dmm.config import DataConfig
 from d3dmm.fileio import write_json
-from d3dmm.model_io import load_model_npz, save_model_npz
+from d3dmm.model_io import cached_model, save_model_npz
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.render import MeshRenderer, set_raycast_threads
 from d3dmm.sample import Sample, save_sample
@@ -113,18 +113,6 @@ def make_sample(model, identities, data, index):
     )
 
 
-_WORKER_MODELS = {}
-
-
-def _worker_model(path):
-    # Each worker process reads the model once instead of receiving it per task.
-    key = str(path)
-    if key not in _WORKER_MODELS:
-        _WORKER_MODELS.clear()
-        _WORKER_MODELS[key] = load_model_npz(path)
-    return _WORKER_MODELS[key]
-
-
 def _sample_path(out, index):
     return Path(out) / "samples" / f"{index:06d}.npz"
 
@@ -136,7 +124,7 @@ def _read_meta(path):
 
 def _generate(out, model_path, data_dict, indices, previews, single_thread):
     data = DataConfig(**data_dict)
-    model = _worker_model(model_path)
+    model = cached_model(model_path)
     if single_thread:
         set_raycast_threads(1)
     # One BLAS thread everywhere: a matrix product's bits must not depend on -j.
