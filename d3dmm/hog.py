@@ -1,0 +1,91 @@
+"""HOG descriptors at arbitrary points, with gradients binned once per image.
+
+A cascade samples HOG at new landmark positions at every stage. Recomputing HOG
+from pixels each time is too slow for a fit of a few milliseconds, so the image's
+gradient orientations are binned once into per-pixel channels and summed with an
+integral image; a cell anywhere then costs four lookups per channel. The binning
+follows scikit-image's ``hog`` (central differences, unsigned orientations in 9 hard
+bins, cell means), and the tests check the cells against it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+N_BINS = 9
+
+
+def orientation_channels(gray):
+    """Gradient magnitude split into orientation bins.
+
+    Parameters
+    ----------
+    gray : (H, W) float
+
+    Returns
+    -------
+    (H, W, 9) float32
+        Channel ``b`` holds the magnitude of pixels whose unsigned orientation is in
+        ``[20 b, 20 (b + 1))`` degrees (0 elsewhere).
+    """
+    gray = np.asarray(gray, dtype=np.float32)
+    g_row = np.zeros_like(gray)
+    g_col = np.zeros_like(gray)
+    g_row[1:-1] = gray[2:] - gray[:-2]
+    g_col[:, 1:-1] = gray[:, 2:] - gray[:, :-2]
+    magnitude = np.hypot(g_row, g_col)
+    angle = np.rad2deg(np.arctan2(g_row, g_col)) % 180.0
+    bins = np.minimum((angle * (N_BINS / 180.0)).astype(np.int32), N_BINS - 1)
+    out = np.zeros(gray.shape + (N_BINS,), np.float32)
+    np.put_along_axis(out, bins[..., None], magnitude[..., None], axis=2)
+    return out
+
+
+class HogImage:
+    """One image's binned gradients, ready to give cells anywhere.
+
+    Parameters
+    ----------
+    gray : (H, W) float
+    """
+
+    def __init__(self, gray):
+        channels = orientation_channels(gray)
+        h, w = channels.shape[:2]
+        self.shape = (h, w)
+        self.integral = np.zeros((h + 1, w + 1, N_BINS), np.float64)
+        self.integral[1:, 1:] = channels.cumsum(axis=0).cumsum(axis=1)
+
+    def cells(self, points, cell_px, n_cells):
+        """Mean orientation histograms of the ``n_cells x n_cells`` cells centred on each point.
+
+        Parameters
+        ----------
+        points : (L, 2) float, pixels (x, y)
+        cell_px : int
+        n_cells : int
+
+        Returns
+        -------
+        (L, n_cells, n_cells, 9) float
+            Cells outside the image count only their pixels inside it (empty cells are 0).
+        """
+        points = np.asarray(points, dtype=float)
+        h, w = self.shape
+        half = n_cells * cell_px / 2.0
+        offsets = np.arange(n_cells + 1) * cell_px
+        x_edges = np.clip(np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets, 0, w)
+        y_edges = np.clip(np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets, 0, h)
+        ii = self.integral
+        ys0, ys1 = y_edges[:, :-1, None], y_edges[:, 1:, None]
+        xs0, xs1 = x_edges[:, None, :-1], x_edges[:, None, 1:]
+        sums = ii[ys1, xs1] - ii[ys0, xs1] - ii[ys1, xs0] + ii[ys0, xs0]
+        area = np.maximum((ys1 - ys0) * (xs1 - xs0), 1)[..., None]
+        return sums / area
+
+    def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
+        """HOG descriptors ``(L, n_cells^2 * 9)``: the cells round each point, L2-Hys normalised."""
+        d = self.cells(points, cell_px, n_cells).reshape(len(points), -1)
+        d = d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
+        d = np.minimum(d, 0.2)
+        return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
