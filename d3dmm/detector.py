@@ -1,0 +1,58 @@
+"""The 2D landmark detector's run-time side: supervised descent from a face box."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .canonical import box_frame, to_gray
+from .hog import HogImage
+from .landmarks import N_LANDMARKS
+
+
+@dataclass(eq=False)
+class LandmarkDetector:
+    """Supervised descent (Xiong and De la Torre 2013) on HOG at the current landmarks.
+
+    Attributes
+    ----------
+    indices : (L,) int
+        The iBUG landmarks it predicts (0-based).
+    mean_shape : (L, 2) float
+        Start shape in canonical pixels of the box frame.
+    stages : list of ((d, 2L) float, (2L,) float)
+        Per stage, the linear map from HOG features to landmark updates (canonical px).
+    size, margin, cell_px, n_cells : int
+        The canonical frame (``size`` px square, box inset by ``margin``) and HOG cells.
+    """
+
+    indices: np.ndarray
+    mean_shape: np.ndarray
+    stages: list = field(default_factory=list)
+    size: int = 96
+    margin: int = 16
+    cell_px: int = 6
+    n_cells: int = 4
+
+    def features(self, hog, shape):
+        """(d,) float: HOG at the shape's points (canonical px)."""
+        return hog.descriptors(shape, self.cell_px, self.n_cells).reshape(-1)
+
+    def run(self, gray, box, stages=None):
+        """Canonical landmark estimates after each stage: list of (L, 2), first the start."""
+        frame = box_frame(box, self.size, self.margin)
+        hog = HogImage(frame.warp(gray))
+        shape = self.mean_shape.copy()
+        history = [shape.copy()]
+        for w, b in self.stages[: stages if stages is not None else len(self.stages)]:
+            shape = shape + (self.features(hog, shape) @ w + b).reshape(-1, 2)
+            history.append(shape.copy())
+        return frame, history
+
+    def detect(self, image, box):
+        """Landmarks ``(68, 2)`` in image pixels (NaN for those it does not predict)."""
+        frame, history = self.run(to_gray(image), box)
+        out = np.full((N_LANDMARKS, 2), np.nan)
+        out[self.indices] = frame.to_image(history[-1])
+        return out

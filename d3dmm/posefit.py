@@ -1,0 +1,68 @@
+"""Weak-perspective pose from 2D landmarks, for a given 3D shape."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .pose import WeakPerspectivePose
+from .rotation import matrix_to_rotvec, rotvec_to_matrix
+
+
+def _initial(points3d, points2d):
+    """Affine camera by least squares, then its nearest scaled rotation."""
+    a = np.column_stack([points3d, np.ones(len(points3d))])
+    cam, *_ = np.linalg.lstsq(a, points2d, rcond=None)  # (4, 2)
+    m = cam[:3].T  # (2, 3) = s * R[:2]
+    u, sv, vt = np.linalg.svd(m, full_matrices=False)
+    rows = u @ vt
+    rot = np.vstack([rows, np.cross(rows[0], rows[1])])
+    return float(np.mean(sv)), rot, cam[3]
+
+
+def fit_pose(points3d, points2d, weights=None, iterations=10):
+    """The weak-perspective pose projecting ``points3d`` onto ``points2d``.
+
+    Parameters
+    ----------
+    points3d : (L, 3) float, mm, model frame
+    points2d : (L, 2) float, px
+    weights : (L,) float, optional
+    iterations : int
+        Gauss-Newton refinements of the affine start.
+
+    Returns
+    -------
+    WeakPerspectivePose
+        With depth offset 0 (weak perspective cannot see it).
+    """
+    points3d = np.asarray(points3d, dtype=float)
+    points2d = np.asarray(points2d, dtype=float)
+    if len(points3d) < 4 or points3d.shape != (len(points2d), 3) or points2d.shape[1] != 2:
+        raise ValueError(f"fit_pose: need at least 4 matching 3D (L, 3) and 2D (L, 2) points, got {points3d.shape} and {points2d.shape}")
+    if not (np.all(np.isfinite(points3d)) and np.all(np.isfinite(points2d))):
+        raise ValueError("fit_pose: non-finite points")
+    w = np.ones(len(points3d)) if weights is None else np.asarray(weights, dtype=float)
+    s, rot, t = _initial(points3d, points2d)
+    log_s = np.log(max(s, 1e-12))
+    sw = np.sqrt(np.repeat(w, 2))
+    for _ in range(iterations):
+        x = points3d @ rot.T  # (L, 3)
+        s = np.exp(log_s)
+        pred = s * x[:, :2] + t
+        r = (points2d - pred).reshape(-1)
+        # d pred / d omega (rotation applied on the left: R <- exp(omega) R): s * ([omega]x x)[:2]
+        j = np.zeros((len(x), 2, 6))
+        j[:, 0, 0] = s * x[:, 0]
+        j[:, 1, 0] = s * x[:, 1]
+        j[:, 0, 1:4] = s * np.stack([np.zeros(len(x)), x[:, 2], -x[:, 1]], axis=1)
+        j[:, 1, 1:4] = s * np.stack([-x[:, 2], np.zeros(len(x)), x[:, 0]], axis=1)
+        j[:, 0, 4] = 1.0
+        j[:, 1, 5] = 1.0
+        j = j.reshape(-1, 6) * sw[:, None]
+        step, *_ = np.linalg.lstsq(j, r * sw, rcond=None)
+        log_s += step[0]
+        rot = rotvec_to_matrix(step[1:4]) @ rot
+        t = t + step[4:6]
+        if np.abs(step).max() < 1e-10:
+            break
+    return WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]), 0.0)

@@ -1,0 +1,108 @@
+"""Training the 2D landmark detector (supervised descent) on synthetic images."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from d3dmm.canonical import box_frame, landmark_box, to_gray
+from d3dmm.detector import LandmarkDetector
+from d3dmm.hog import HogImage
+
+from .ridge import group_split, ridge_fit, select_lambda
+
+
+def disturb_box(box, rng, scale=0.1, shift=0.1):
+    """A face box scaled by up to +-``scale`` and shifted by up to +-``shift`` of its size."""
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    cx = (x0 + x1) / 2 + rng.uniform(-shift, shift) * w
+    cy = (y0 + y1) / 2 + rng.uniform(-shift, shift) * h
+    f = 1 + rng.uniform(-scale, scale)
+    return (cx - f * w / 2, cy - f * h / 2, cx + f * w / 2, cy + f * h / 2)
+
+
+class DetectorTrainer:
+    """Learns a :class:`d3dmm.detector.LandmarkDetector` (scikit-learn estimator shape).
+
+    Parameters
+    ----------
+    n_stages : int
+    perturbations : int
+        Disturbed boxes per training image.
+    lambdas : sequence of float
+        Ridge weights tried per stage (chosen on held-out identities).
+    seed : int
+    """
+
+    def __init__(self, n_stages=4, perturbations=4, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), held_out_fraction=0.2,
+                 seed=0, size=96, margin=16, cell_px=6, n_cells=4):
+        self.n_stages = n_stages
+        self.perturbations = perturbations
+        self.lambdas = lambdas
+        self.held_out_fraction = held_out_fraction
+        self.seed = seed
+        self.size = size
+        self.margin = margin
+        self.cell_px = cell_px
+        self.n_cells = n_cells
+
+    def fit(self, images, landmarks, identities):
+        """Train on images with true landmarks.
+
+        Parameters
+        ----------
+        images : list of (H, W) or (H, W, 3) arrays
+        landmarks : (N, 68, 2) float, px; NaN where undefined
+        identities : (N,) str
+
+        Returns
+        -------
+        self
+            With ``detector_``, ``stage_errors_`` (train and held-out mean landmark error in
+            canonical px per stage, the start first) and ``lambdas_``. Stages are fitted on
+            the training identities; the held-out ones (``held_out_fraction`` of them) choose
+            each stage's lambda.
+        """
+        rng = np.random.default_rng(self.seed)
+        landmarks = np.asarray(landmarks, dtype=float)
+        indices = np.flatnonzero(np.isfinite(landmarks[:, :, 0]).all(axis=0))
+        if len(indices) < 4:
+            raise ValueError("detector: fewer than 4 landmarks are defined in every training image")
+        grays, truths, groups = [], [], []
+        for img, lm, ident in zip(images, landmarks, identities):
+            gray = to_gray(img)
+            for _ in range(self.perturbations):
+                frame = box_frame(disturb_box(landmark_box(lm[indices]), rng), self.size, self.margin)
+                grays.append(frame.warp(gray))
+                truths.append(frame.to_canonical(lm[indices]))
+                groups.append(ident)
+        truths = np.array(truths)
+        # The start is where the mean shape sits in an undisturbed box.
+        base = np.array([box_frame(landmark_box(lm[indices]), self.size, self.margin).to_canonical(lm[indices])
+                         for lm in landmarks])
+        mean_shape = base.mean(axis=0)
+        current = np.repeat(mean_shape[None], len(truths), axis=0)
+        train, held = group_split(groups, self.held_out_fraction, rng)
+        detector = LandmarkDetector(indices, mean_shape, [], self.size, self.margin, self.cell_px, self.n_cells)
+        errors = [self._errors(current, truths, train, held)]
+        chosen = []
+        for _ in range(self.n_stages):
+            x = np.array([detector.features(HogImage(g), c) for g, c in zip(grays, current)])
+            y = (truths - current).reshape(len(truths), -1)
+            # Stages learn from the training identities only; the held-out ones choose lambda
+            # and report honestly how a stage does on faces it never saw.
+            lam, _ = select_lambda(x, y, train, held, list(self.lambdas), scale=1.0)
+            w, b = ridge_fit(x[train], y[train], lam)
+            current = current + (x @ w + b).reshape(current.shape)
+            detector.stages.append((w, b))
+            chosen.append(lam)
+            errors.append(self._errors(current, truths, train, held))
+        self.detector_ = detector
+        self.stage_errors_ = errors
+        self.lambdas_ = chosen
+        return self
+
+    @staticmethod
+    def _errors(current, truths, train, held):
+        e = np.linalg.norm(current - truths, axis=2).mean(axis=1)
+        return {"train_px": float(e[train].mean()), "held_out_px": float(e[held].mean())}

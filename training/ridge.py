@@ -1,0 +1,75 @@
+"""Ridge regression for cascade stages, with lambda chosen on held-out groups.
+
+With fewer samples than features the dual form ``X^T (X X^T + lam I)^-1 Y`` is solved
+by Cholesky (far more accurate than the primal normal equations there); otherwise the
+primal ``(X^T X + lam I)^-1 X^T Y`` with ``X^T X`` accumulated in chunks, so memory does
+not grow with the number of samples. Features and targets are centred; the bias is
+not penalised.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+CHUNK = 4096
+
+
+def ridge_fit(x, y, lam):
+    """Fit ``y ~ x @ w + b``.
+
+    Parameters
+    ----------
+    x : (n, d) float
+    y : (n, m) float
+    lam : float
+
+    Returns
+    -------
+    w : (d, m) float
+    b : (m,) float
+    """
+    x = np.asarray(x)
+    y = np.asarray(y, dtype=np.float64)
+    mx, my = x.mean(axis=0), y.mean(axis=0)
+    n, d = x.shape
+    if n < d:
+        xc = (x - mx).astype(np.float64)
+        k = xc @ xc.T
+        k[np.diag_indices_from(k)] += lam
+        w = xc.T @ cho_solve(cho_factor(k, lower=True, check_finite=False), y - my, check_finite=False)
+    else:
+        g = np.zeros((d, d))
+        r = np.zeros((d, y.shape[1]))
+        for start in range(0, n, CHUNK):
+            xc = (x[start : start + CHUNK] - mx).astype(np.float64)
+            g += xc.T @ xc
+            r += xc.T @ (y[start : start + CHUNK] - my)
+        g[np.diag_indices_from(g)] += lam
+        w = cho_solve(cho_factor(g, lower=True, check_finite=False), r, check_finite=False)
+    return w, my - mx @ w
+
+
+def group_split(groups, held_out_fraction, rng):
+    """(train, held_out) boolean masks splitting by group: no group is in both."""
+    groups = np.asarray(groups)
+    unique = np.unique(groups)
+    n_held = max(1, int(round(held_out_fraction * len(unique))))
+    if len(unique) < 2:
+        raise ValueError("ridge: lambda selection needs samples of at least 2 identities")
+    held = rng.choice(unique, min(n_held, len(unique) - 1), replace=False)
+    mask = np.isin(groups, held)
+    return ~mask, mask
+
+
+def select_lambda(x, y, train, held_out, lambdas, scale):
+    """The lambda with the lowest held-out error, and every lambda's error.
+
+    The error is the mean squared residual with each target column divided by ``scale``.
+    """
+    errors = []
+    for lam in lambdas:
+        w, b = ridge_fit(x[train], y[train], lam)
+        r = (y[held_out] - (x[held_out] @ w + b)) / scale
+        errors.append(float(np.mean(r**2)))
+    return lambdas[int(np.argmin(errors))], errors
