@@ -81,6 +81,95 @@ def _cmd_register(args):
     return 1 if summary["failed"] else 0
 
 
+def _cmd_train(args):
+    from .config import load_config
+    from .model_io import load_model
+
+    config = load_config(args.config)
+    from training.train import load_training_set, train_fitter
+
+    samples, targets = load_training_set(args.data, args.targets)
+    model = load_model(args.model) if args.model else load_model(__import__("pathlib").Path(args.data) / "model.npz")
+    fitter, report = train_fitter(model, samples, targets, config.cascade)
+    fitter.save(args.out)
+    print(json.dumps({"out": args.out, "cascade_stages": len(fitter.cascade.stages),
+                      "cascade_stage_errors": report["cascade_stage_errors"],
+                      "detector_held_out_px": [e["held_out_px"] for e in report["detector_stage_errors"]],
+                      "samples": report["samples"], "augmented_samples": report["augmented_samples"]}))
+    return 0
+
+
+def _read_image(path):
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def _cmd_fit(args):
+    from pathlib import Path
+
+    import numpy as np
+
+    from .fileio import atomic_path, write_json
+    from .fitter import Fitter
+    from .mesh_io import export_mesh
+    from .pts import write_pts
+
+    fitter = Fitter.load(args.fitter)
+    box = None
+    if args.box:
+        box = tuple(float(v) for v in args.box.split(","))
+    out = Path(args.out)
+    failed = 0
+    for path in args.images:
+        stem = out / Path(path).stem
+        try:
+            image = _read_image(path)
+            result = fitter.fit(image, box=box)
+            export_mesh(stem.with_suffix(".ply"), result.vertices, result.triangles)
+            depth = result.depth_image(image.shape[:2])
+            with atomic_path(stem.with_suffix(".npy")) as tmp:
+                np.save(tmp, depth.astype(np.float32), allow_pickle=False)
+            _write_depth_png(stem.with_name(stem.name + "_depth.png"), depth)
+            lm = result.landmarks
+            write_pts(stem.with_suffix(".pts"), lm[np.isfinite(lm).all(axis=1)])
+            import cv2
+
+            with atomic_path(stem.with_name(stem.name + "_overlay.png")) as tmp:
+                cv2.imwrite(str(tmp), cv2.cvtColor(result.overlay(image), cv2.COLOR_RGB2BGR))
+            yaw, pitch, roll = result.yaw_pitch_roll
+            write_json(stem.with_suffix(".json"), {"image": str(path), "yaw_deg": yaw, "pitch_deg": pitch,
+                                                   "roll_deg": roll, "alpha_mm": result.alpha.tolist(),
+                                                   "pose": result.pose.full_vector.tolist()})
+            print(f"{path}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}")
+        except ValueError as exc:
+            failed += 1
+            print(f"{path}: error: {exc}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _write_depth_png(path, depth):
+    """A 16-bit PNG of a depth map and, beside it, the JSON that turns its values back into mm."""
+    import cv2
+    import numpy as np
+
+    from .fileio import atomic_path, write_json
+
+    valid = np.isfinite(depth)
+    lo = float(np.min(depth[valid])) if valid.any() else 0.0
+    hi = float(np.max(depth[valid])) if valid.any() else 1.0
+    scale = max(hi - lo, 1e-6) / 65534.0
+    png = np.zeros(depth.shape, np.uint16)
+    png[valid] = np.rint((depth[valid] - lo) / scale).astype(np.uint16) + 1  # 0 marks no surface
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), png)
+    write_json(path.with_suffix(".json"), {"depth_mm": "offset_mm + scale_mm * (value - 1)", "offset_mm": lo,
+                                           "scale_mm": scale, "invalid_value": 0})
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="d3dmm", description="Discriminative 3D Morphable Model fitting.")
     parser.add_argument("--version", action="version", version=f"d3dmm {__version__}")
@@ -109,6 +198,24 @@ def build_parser():
     p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
     p.set_defaults(func=_cmd_register)
+
+    p = sub.add_parser("train", help="train a fitter (landmark detector and cascade)",
+                       description="Train the landmark detector and the discriminative cascade; writes one .npz.")
+    _add_config(p)
+    p.add_argument("--data", required=True, metavar="DIR", help="data set directory")
+    p.add_argument("--targets", metavar="DIR", help="registration output (d3dmm register); default the synthetic ground truth")
+    p.add_argument("--model", metavar="PATH", help="model file; default the data set's model.npz")
+    p.add_argument("--out", required=True, metavar="FITTER.npz")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("fit", help="fit images with a trained fitter",
+                       description="Writes per image: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
+                                   "scale JSON), landmarks (.pts), _overlay.png and a .json with the pose.")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("--fitter", required=True, metavar="PATH", help="a fitter from d3dmm train")
+    p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: OpenCV's face detector)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_cmd_fit)
 
     p = sub.add_parser("model", help="describe or export a morphable model",
                        description="Build or load a model, print its summary, optionally save it as .npz.")

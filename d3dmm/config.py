@@ -125,10 +125,27 @@ class RegistrationConfig:
 
 @dataclass
 class CascadeConfig:
-    """``[cascade]``: no keys yet (the cascade issue adds them)."""
+    """``[cascade]``: the landmark detector and the discriminative cascade."""
+
+    stages: int = 5  # at most; training stops when a stage helps held-out faces by less than min_improvement
+    shape_components: int = 20  # shape coefficients regressed (standard deviations)
+    augmentations: int = 5  # disturbed face boxes (initialisations) per training image
+    box_scale: float = 0.1  # boxes are scaled by up to +- this
+    box_shift: float = 0.1  # and shifted by up to +- this of their size
+    min_improvement: float = 0.01
+    held_out_fraction: float = 0.2  # identities that choose lambda and stop the cascade
+    lambdas: list = field(default_factory=lambda: [10.0, 100.0, 1000.0, 10000.0, 100000.0])
+    detector_stages: int = 4
+    detector_perturbations: int = 4
+    seed: int = 0
 
     def validate(self, where):
-        pass
+        for key in ("stages", "shape_components", "augmentations", "detector_stages", "detector_perturbations"):
+            _positive(where, key, getattr(self, key))
+        if not 0 < self.held_out_fraction < 1:
+            raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
+        if not self.lambdas or any(v <= 0 for v in self.lambdas):
+            raise ValueError(f"{where} lambdas: expected positive values, got {self.lambdas}")
 
 
 @dataclass

@@ -13,7 +13,7 @@ def test_version():
     assert out.stdout.strip() == f"d3dmm {__version__}"
 
 
-@pytest.mark.parametrize("command", ["synth", "model", "register"])
+@pytest.mark.parametrize("command", ["synth", "model", "register", "train", "fit"])
 def test_subcommand_help(command, capsys):
     with pytest.raises(SystemExit) as info:
         main([command, "--help"])
@@ -64,3 +64,37 @@ def test_register_command(tmp_path, capsys):
 def test_register_refuses_a_directory_without_manifest(tmp_path, capsys):
     assert main(["register", "--data", str(tmp_path), "--out", str(tmp_path / "t")]) == 2
     assert "manifest.json: no such file" in capsys.readouterr().err
+
+
+def test_train_and_fit_commands(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    from d3dmm.canonical import landmark_box
+    from d3dmm.pts import read_pts
+    from d3dmm.sample import load_sample
+
+    config = tmp_path / "c.toml"
+    config.write_text("[model]\nidentities = 20\nspacing_mm = 3.0\n[data]\nheight = 240\nwidth = 320\npixels_per_mm = 0.9\n"
+                      "[cascade]\nstages = 2\naugmentations = 2\ndetector_stages = 2\ndetector_perturbations = 2\n")
+    assert main(["synth", "--config", str(config), "--out", str(tmp_path / "ds"), "--identities", "12",
+                 "--samples-per-identity", "2"]) == 0
+    assert main(["train", "--config", str(config), "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "f.npz")]) == 0
+    capsys.readouterr()
+    s = load_sample(tmp_path / "ds" / "samples" / "000000.npz")
+    cv2.imwrite(str(tmp_path / "face.png"), cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR))
+    box = ",".join(str(v) for v in landmark_box(s.landmarks))
+    assert main(["fit", str(tmp_path / "face.png"), "--fitter", str(tmp_path / "f.npz"), "--box", box,
+                 "--out", str(tmp_path / "out")]) == 0
+    out = tmp_path / "out"
+    for name in ("face.ply", "face.npy", "face_depth.png", "face_depth.json", "face.pts", "face_overlay.png", "face.json"):
+        assert (out / name).is_file(), name
+    depth = np.load(out / "face.npy", allow_pickle=False)
+    scale = json.loads((out / "face_depth.json").read_text())
+    png = cv2.imread(str(out / "face_depth.png"), cv2.IMREAD_UNCHANGED)
+    valid = png > 0
+    back = scale["offset_mm"] + scale["scale_mm"] * (png[valid].astype(float) - 1)
+    np.testing.assert_allclose(back, depth[valid], atol=scale["scale_mm"])
+    assert read_pts(out / "face.pts").shape == (68, 2)
+    assert main(["fit", str(tmp_path / "missing.png"), "--fitter", str(tmp_path / "f.npz"), "--out", str(out)]) == 1
+    assert "not a readable image" in capsys.readouterr().err

@@ -320,7 +320,8 @@ def test_bad_landmark_mapping(tmp_path, body, message):
         ("[data]\nyaw_deg = true\n", "yaw_deg: expected float, got bool"),
         ("[modle]\npath = \"x\"\n", r"unknown section \[modle\]"),
         ("[data]\ndefects = \"some\"\n", "defects: expected one of"),
-        ("[cascade]\nstages = 5\n", r"\[cascade\] unknown key 'stages'"),
+        ("[cascade]\nstagez = 5\n", r"\[cascade\] unknown key 'stagez'"),
+        ("[cascade]\nlambdas = [1, \"a\"]\n", "lambdas: expected a list of numbers"),
         ("[data\n", "not valid TOML"),
     ],
 )

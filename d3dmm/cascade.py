@@ -1,0 +1,120 @@
+"""The discriminative cascade's run-time side (equation 11: ``P_t = P_(t-1) + R_t F(I, P_(t-1))``).
+
+Parameters ``P`` are the first ``n_shape`` shape coefficients in standard deviations
+and the weak-perspective pose vector, expressed in a canonical frame: the image is
+resampled once, from the initial pose, so the face has a fixed scale
+(``canonical_scale`` px/mm) and sits at the centre of a ``size`` px square. Features
+are HOG at the projections of the model's landmarks under the current parameters
+(zeroed where the current pose turns a landmark away from the camera), and the
+initial landmarks minus the current projections, which carry where the detector
+saw the face.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .canonical import Frame
+from .hog import HogImage
+from .pose import WeakPerspectivePose
+from .render import vertex_normals
+
+
+def to_canonical_pose(pose, frame):
+    """A pose in image pixels as the same pose in the canonical frame."""
+    return WeakPerspectivePose(pose.log_scale + np.log(frame.scale), pose.rotvec,
+                               frame.scale * pose.tx + frame.offset[0], frame.scale * pose.ty + frame.offset[1],
+                               pose.depth_offset)
+
+
+def to_image_pose(pose, frame):
+    """Inverse of :func:`to_canonical_pose`."""
+    return WeakPerspectivePose(pose.log_scale - np.log(frame.scale), pose.rotvec,
+                               (pose.tx - frame.offset[0]) / frame.scale, (pose.ty - frame.offset[1]) / frame.scale,
+                               pose.depth_offset)
+
+
+@dataclass(eq=False)
+class Cascade:
+    """A trained cascade of linear regressors.
+
+    Attributes
+    ----------
+    n_shape : int
+        Shape coefficients regressed (standard deviations).
+    landmarks : (L,) int
+        iBUG indices of the model landmarks sampled.
+    stages : list of ((d, n_shape + 6) float, (n_shape + 6,) float)
+        Per stage, features to parameter update.
+    size : int
+    canonical_scale : float, px/mm
+    cell_px, n_cells : int
+    """
+
+    n_shape: int
+    landmarks: np.ndarray
+    stages: list = field(default_factory=list)
+    size: int = 128
+    canonical_scale: float = 0.6
+    cell_px: int = 6
+    n_cells: int = 4
+
+    def frame(self, pose):
+        """The canonical frame set by an (initial) pose."""
+        a = self.canonical_scale / pose.scale
+        return Frame(a, (self.size / 2 - a * pose.tx, self.size / 2 - a * pose.ty), self.size)
+
+    def prepare(self, model):
+        """Per-model constants: landmark vertex ids, the basis rows and the mean's landmark normals."""
+        vid = model.landmark_ids[self.landmarks]
+        if np.any(vid < 0):
+            raise ValueError("cascade: the model does not define every landmark the cascade samples")
+        rows = (3 * vid[:, None] + np.arange(3)).reshape(-1)
+        basis = model.basis[rows, : self.n_shape] * model.std[: self.n_shape]
+        normals = vertex_normals(model.mean, model.triangles)[vid]
+        return model.mean[vid], basis, normals
+
+    def project(self, constants, params):
+        """Projected landmarks (L, 2) and visibility (L,) for canonical parameters ``params``."""
+        mean, basis, normals = constants
+        shape = mean + (basis @ params[: self.n_shape]).reshape(-1, 3)
+        pose = WeakPerspectivePose.from_vector(params[self.n_shape :])
+        visible = (normals @ pose.rotation.T)[:, 2] < 0
+        return pose.project(shape), visible
+
+    def features(self, hog, constants, params, initial_landmarks):
+        """(d,) float: masked HOG at the projected landmarks, then the initial-landmark residuals."""
+        points, visible = self.project(constants, params)
+        d = hog.descriptors(points, self.cell_px, self.n_cells) * visible[:, None]
+        residual = (initial_landmarks - points) / self.size
+        return np.concatenate([d.reshape(-1), np.nan_to_num(residual).reshape(-1)])
+
+    def run(self, model, gray, alpha_std, pose, initial_landmarks, constants=None):
+        """Apply the stages.
+
+        Parameters
+        ----------
+        model : MorphableModel
+        gray : (H, W) float32
+        alpha_std : (n_shape,) float
+        pose : WeakPerspectivePose, image pixels
+        initial_landmarks : (L, 2) float, image pixels (NaN allowed)
+
+        Returns
+        -------
+        list of ((n_shape,) float, WeakPerspectivePose)
+            The start, then the estimate after each stage, in image pixels.
+        """
+        constants = constants or self.prepare(model)
+        frame = self.frame(pose)
+        hog = HogImage(frame.warp(gray))
+        lm_c = frame.to_canonical(initial_landmarks)
+        params = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])
+        history = [(alpha_std.copy(), pose)]
+        for w, b in self.stages:
+            params = params + self.features(hog, constants, params, lm_c) @ w + b
+            history.append((params[: self.n_shape].copy(),
+                            to_image_pose(WeakPerspectivePose.from_vector(params[self.n_shape :]), frame)))
+        return history

@@ -1,0 +1,120 @@
+import json
+
+import numpy as np
+import pytest
+
+from d3dmm.canonical import landmark_box
+from d3dmm.config import CascadeConfig, Config
+from d3dmm.fitter import Fitter
+from d3dmm.sample import load_sample
+from training.detector import disturb_box
+from training.ridge import ridge_fit
+from training.synth import synthesize
+from training.train import load_training_set, train_fitter
+
+
+def _data(root, small_model, identities, seed):
+    c = Config()
+    c.data.identities, c.data.samples_per_identity, c.data.seed = identities, 2, seed
+    c.data.height, c.data.width, c.data.pixels_per_mm = 240, 320, 0.9
+    synthesize(c, root, model=small_model, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, small_model):
+    root = _data(tmp_path_factory.mktemp("fit") / "train", small_model, 30, 1)
+    samples, targets = load_training_set(root, progress=False)
+    config = CascadeConfig(stages=3, augmentations=3, detector_stages=3, detector_perturbations=3)
+    fitter, report = train_fitter(small_model, samples, targets, config, progress=False)
+    test = _data(tmp_path_factory.mktemp("fit") / "test", small_model, 6, 2)
+    return fitter, report, test
+
+
+def test_ridge_dual_equals_primal():
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(20, 50)), rng.normal(size=(20, 3))
+    w, b = ridge_fit(x, y, 0.5)
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    primal = np.linalg.solve(xc.T @ xc + 0.5 * np.eye(50), xc.T @ yc)
+    np.testing.assert_allclose(w, primal, atol=1e-10)
+    x2 = rng.normal(size=(200, 10))
+    w2, _ = ridge_fit(x2, x2 @ np.arange(10.0)[:, None], 1e-9)
+    np.testing.assert_allclose(w2[:, 0], np.arange(10.0), atol=1e-6)
+
+
+def test_every_stage_lowers_held_out_error(trained):
+    _, report, _ = trained
+    errors = [e["held_out"] for e in report["cascade_stage_errors"]]
+    assert len(errors) >= 2, "the cascade kept no stage"
+    assert all(b <= 0.99 * a for a, b in zip(errors, errors[1:]))
+    det = [e["held_out_px"] for e in report["detector_stage_errors"]]
+    assert det[-1] < 0.7 * det[0]
+
+
+def test_fit_improves_on_the_detector(trained):
+    fitter, _, test = trained
+    rng = np.random.default_rng(3)
+    initial, final = [], []
+    manifest = json.loads((test / "manifest.json").read_text())
+    for entry in manifest["samples"]:
+        s = load_sample(test / entry["file"])
+        r = fitter.fit(s.image, box=disturb_box(landmark_box(s.landmarks), rng))
+        initial.append(np.nanmean(np.linalg.norm(r.initial_landmarks - s.landmarks, axis=1)))
+        final.append(np.nanmean(np.linalg.norm(r.landmarks - s.landmarks, axis=1)))
+    assert np.mean(final) < np.mean(initial)
+
+
+def test_save_load_round_trip(trained, tmp_path):
+    fitter, _, test = trained
+    fitter.save(tmp_path / "f.npz")
+    again = Fitter.load(tmp_path / "f.npz")
+    s = load_sample(test / "samples" / "000000.npz")
+    box = landmark_box(s.landmarks)
+    a, b = fitter.fit(s.image, box=box), again.fit(s.image, box=box)
+    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-4)
+    np.testing.assert_allclose(a.pose.full_vector, b.pose.full_vector, atol=1e-6)
+    with np.load(tmp_path / "f.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["format_version"] = 99
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(ValueError, match="fitter format version 99"):
+        Fitter.load(tmp_path / "bad.npz")
+
+
+def test_result_outputs(trained):
+    fitter, _, test = trained
+    s = load_sample(test / "samples" / "000001.npz")
+    r = fitter.fit(s.image, box=landmark_box(s.landmarks))
+    depth = r.depth_image(s.image.shape[:2])
+    assert np.isfinite(depth).sum() > 1000
+    assert r.mesh().vertices.shape == (fitter.model.n_vertices, 3)
+    assert r.overlay(s.image).shape == s.image.shape
+    assert len(r.history) == len(fitter.cascade.stages) + 1
+    # Grey and float images are converted, not refused.
+    grey = s.image.mean(axis=2) / 255.0
+    assert np.isfinite(fitter.fit(grey, box=landmark_box(s.landmarks)).alpha).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"image": np.zeros((0, 0), np.uint8)}, r"too small \(0x0 px\)"),
+        ({"image": np.zeros((20, 20, 2), np.uint8)}, "image: expected"),
+        ({"image": np.zeros((4, 4), np.uint8)}, "too small"),
+        ({"box": (1000, 1000, 1200, 1200)}, "lies outside"),
+        ({"box": (10, 10, 5, 50)}, "x1 > x0"),
+        ({"landmarks": np.zeros((5, 2))}, r"expected shape \(68, 2\)"),
+        ({"landmarks": np.full((68, 2), np.nan)}, "0 usable"),
+        ({"image": np.full((50, 50), 2.0)}, r"values in \[0, 1\]"),
+    ],
+)
+def test_bad_fit_input(trained, kwargs, message):
+    fitter, _, test = trained
+    s = load_sample(test / "samples" / "000000.npz")
+    args = {"image": s.image, "box": landmark_box(s.landmarks)}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        fitter.fit(args.pop("image"), **args)

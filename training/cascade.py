@@ -1,0 +1,119 @@
+"""Learning the discriminative cascade (equations 13-15)."""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from d3dmm.cascade import Cascade, to_canonical_pose
+from d3dmm.hog import HogImage
+
+from .ridge import group_split, ridge_fit, select_lambda
+
+
+class CascadeTrainer:
+    """Learns a :class:`d3dmm.cascade.Cascade` (scikit-learn estimator shape).
+
+    Each stage is an independent ridge regression from the features at the current
+    estimates to the remaining parameter error; after it is learnt it is applied to
+    every training sample and the next stage learns from the new features. Stages
+    learn from the training identities; held-out identities (``held_out_fraction``,
+    never split across augmented copies of one image) choose each stage's lambda and
+    stop the cascade when a stage lowers their error by less than ``min_improvement``.
+
+    Parameters
+    ----------
+    n_stages : int
+    n_shape : int
+    lambdas : sequence of float
+    min_improvement : float
+    held_out_fraction : float
+    seed : int
+    size, canonical_scale, cell_px, n_cells
+        The canonical frame and HOG cells (see :class:`d3dmm.cascade.Cascade`).
+    """
+
+    def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
+                 held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4, progress=False):
+        self.n_stages = n_stages
+        self.n_shape = n_shape
+        self.lambdas = lambdas
+        self.min_improvement = min_improvement
+        self.held_out_fraction = held_out_fraction
+        self.seed = seed
+        self.size = size
+        self.canonical_scale = canonical_scale
+        self.cell_px = cell_px
+        self.n_cells = n_cells
+        self.progress = progress
+
+    def fit(self, model, grays, starts, targets, initial_landmarks, groups):
+        """Train.
+
+        Parameters
+        ----------
+        model : MorphableModel
+        grays : list of (H, W) float32
+            One grey image per training sample (augmented copies may share one array).
+        starts, targets : list of ((n_shape,) float, WeakPerspectivePose)
+            Start and target per sample: shape coefficients in standard deviations and
+            the pose in image pixels.
+        initial_landmarks : (N, 68, 2) float, px
+            The landmarks the start was fitted to.
+        groups : (N,) str
+            Identity of each sample.
+
+        Returns
+        -------
+        self
+            With ``cascade_``, ``stage_errors_`` (the start first: mean squared parameter
+            error, each parameter divided by its spread at the start, on training and
+            held-out identities) and ``lambdas_``.
+        """
+        rng = np.random.default_rng(self.seed)
+        k = min(self.n_shape, model.n_components)
+        cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale, self.cell_px, self.n_cells)
+        constants = cascade.prepare(model)
+        canon, lms, current, goal = [], [], [], []
+        for gray, (a0, p0), (a1, p1), lm in zip(grays, starts, targets, initial_landmarks):
+            frame = cascade.frame(p0)
+            canon.append(frame.warp(gray))
+            lms.append(frame.to_canonical(np.asarray(lm)[cascade.landmarks]))
+            current.append(np.concatenate([_pad(a0, k), to_canonical_pose(p0, frame).vector]))
+            goal.append(np.concatenate([_pad(a1, k), to_canonical_pose(p1, frame).vector]))
+        current, goal = np.array(current), np.array(goal)
+        train, held = group_split(groups, self.held_out_fraction, rng)
+        scale = np.maximum((goal - current)[train].std(axis=0), 1e-9)
+        errors = [self._errors(current, goal, scale, train, held)]
+        chosen = []
+        stages = range(self.n_stages)
+        for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
+            x = np.array([cascade.features(HogImage(c), constants, p, lm) for c, p, lm in zip(canon, current, lms)],
+                         dtype=np.float32)
+            y = goal - current
+            lam, _ = select_lambda(x, y, train, held, list(self.lambdas), scale)
+            w, b = ridge_fit(x[train], y[train], lam)
+            updated = current + x @ w + b
+            stage_errors = self._errors(updated, goal, scale, train, held)
+            if stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:
+                break  # this stage would not help faces it has not seen
+            cascade.stages.append((w.astype(np.float64), b))
+            current = updated
+            errors.append(stage_errors)
+            chosen.append(lam)
+        self.cascade_ = cascade
+        self.stage_errors_ = errors
+        self.lambdas_ = chosen
+        return self
+
+    @staticmethod
+    def _errors(current, goal, scale, train, held):
+        r = ((goal - current) / scale) ** 2
+        return {"train": float(r[train].mean()), "held_out": float(r[held].mean())}
+
+
+def _pad(alpha, k):
+    out = np.zeros(k)
+    alpha = np.asarray(alpha, dtype=float)[:k]
+    out[: len(alpha)] = alpha
+    return out

@@ -1,0 +1,117 @@
+"""Training a fitter: landmark detector, augmented initialisations, cascade (``d3dmm train``)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from d3dmm.canonical import landmark_box, to_gray
+from d3dmm.config import CascadeConfig
+from d3dmm.fitter import Fitter
+from d3dmm.posefit import fit_pose
+from d3dmm.sample import load_sample
+from d3dmm.targets import load_target
+
+from .cascade import CascadeTrainer
+from .detector import DetectorTrainer, disturb_box
+
+
+def load_training_set(data_dir, targets_dir=None, progress=True):
+    """Samples of a data set and their regression targets.
+
+    Parameters
+    ----------
+    data_dir : str or Path
+    targets_dir : str or Path, optional
+        Registration results (``d3dmm register``); without it, the synthetic ground truth
+        (``alpha`` and ``pose`` in the samples) is used.
+
+    Returns
+    -------
+    samples : list of Sample
+    targets : list of ((k,) float mm, WeakPerspectivePose)
+    """
+    from d3dmm.pose import WeakPerspectivePose
+    from registration.batch import read_manifest
+
+    manifest = read_manifest(data_dir)
+    samples, targets = [], []
+    for entry in tqdm(manifest["samples"], desc="load", unit="sample", disable=not progress):
+        sample = load_sample(Path(data_dir) / entry["file"])
+        if targets_dir is not None:
+            path = Path(targets_dir) / "targets" / Path(entry["file"]).name
+            if not path.is_file():
+                continue  # registration failed for this sample: it has no target
+            t = load_target(path)
+            targets.append((t.alpha, t.pose))
+        else:
+            if sample.alpha is None or sample.pose is None:
+                raise ValueError(f"{entry['file']}: no ground truth; pass the registration targets (--targets)")
+            targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
+        samples.append(sample)
+    if not samples:
+        raise ValueError(f"{data_dir}: no sample with a target")
+    return samples, targets
+
+
+def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift):
+    """Augmented starts: per sample, ``n`` disturbed boxes, detected landmarks, mean-shape pose.
+
+    Returns
+    -------
+    list of (sample index, landmarks (68, 2), WeakPerspectivePose)
+    """
+    mean_lm = fitter_model.landmarks()
+    out = []
+    for i, s in enumerate(samples):
+        gray = to_gray(s.image)
+        box = landmark_box(s.landmarks[detector.indices])
+        for _ in range(n):
+            lm = detector.detect(gray, disturb_box(box, rng, box_scale, box_shift))
+            use = detector.indices[np.isin(detector.indices, fitter_model.defined_landmarks)]
+            out.append((i, lm, fit_pose(mean_lm[use], lm[use])))
+    return out
+
+
+def train_fitter(model, samples, targets, config=None, progress=True):
+    """Train the detector and the cascade.
+
+    Returns
+    -------
+    fitter : Fitter
+    report : dict
+        Stage errors of both learners, lambdas, counts and seconds.
+    """
+    c = config or CascadeConfig()
+    rng = np.random.default_rng(c.seed)
+    t0 = time.perf_counter()
+    det = DetectorTrainer(c.detector_stages, c.detector_perturbations, tuple(c.lambdas), c.held_out_fraction, c.seed)
+    det.fit([s.image for s in samples], np.array([s.landmarks for s in samples]), [s.identity for s in samples])
+    t1 = time.perf_counter()
+    starts = initialisations(model, det.detector_, samples, c.augmentations, rng, c.box_scale, c.box_shift)
+    grays = [to_gray(s.image) for s in samples]
+    t2 = time.perf_counter()
+    k = min(c.shape_components, model.n_components)
+    trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
+                             progress=progress)
+    trainer.fit(
+        model,
+        [grays[i] for i, _, _ in starts],
+        [(np.zeros(k), pose) for _, _, pose in starts],
+        [(targets[i][0][:k] / model.std[:k], targets[i][1]) for i, _, _ in starts],
+        np.array([lm for _, lm, _ in starts]),
+        [samples[i].identity for i, _, _ in starts],
+    )
+    t3 = time.perf_counter()
+    report = {
+        "detector_stage_errors": det.stage_errors_, "detector_lambdas": det.lambdas_,
+        "cascade_stage_errors": trainer.stage_errors_, "cascade_lambdas": trainer.lambdas_,
+        "samples": len(samples), "augmented_samples": len(starts),
+        "detector_seconds": t1 - t0, "initialisation_seconds": t2 - t1, "cascade_seconds": t3 - t2,
+    }
+    fitter = Fitter(model, det.detector_, trainer.cascade_, meta={"config": asdict(c), "training": report})
+    return fitter, report
