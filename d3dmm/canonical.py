@@ -30,10 +30,28 @@ class Frame:
     def to_image(self, points):
         return (np.asarray(points, dtype=float) - np.asarray(self.offset)) / self.scale
 
-    def warp(self, gray):
-        """The canonical ``(size, size)`` float32 image, bilinear, borders replicated."""
-        m = np.array([[self.scale, 0.0, self.offset[0]], [0.0, self.scale, self.offset[1]]])
-        return cv2.warpAffine(gray, m, (self.size, self.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    def warp(self, image):
+        """The canonical ``(size, size)`` grey float32 image in [0, 1], bilinear, borders replicated.
+
+        Only the part of ``image`` (grey or RGB, uint8 or float in [0, 1]) under the
+        canonical square is converted (RGB to grey with the ITU-R 601 weights), so the
+        cost does not grow with the image.
+        """
+        h, w = image.shape[:2]
+        (x0, y0), (x1, y1) = self.to_image([[0.0, 0.0], [self.size, self.size]])
+        c0, r0 = min(max(int(np.floor(x0)) - 2, 0), w - 1), min(max(int(np.floor(y0)) - 2, 0), h - 1)
+        c1, r1 = max(min(int(np.ceil(x1)) + 3, w), c0 + 1), max(min(int(np.ceil(y1)) + 3, h), r0 + 1)
+        crop = image[r0:r1, c0:c1]
+        if crop.ndim == 3:
+            crop = crop[..., 0] if crop.shape[2] == 1 else crop[..., :3]
+        if crop.ndim == 3:
+            # uint8 stays uint8 through the grey conversion and the warp (OpenCV's fast paths).
+            crop = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY)
+        m = np.array([[self.scale, 0.0, self.offset[0] + self.scale * c0],
+                      [0.0, self.scale, self.offset[1] + self.scale * r0]])
+        src = np.ascontiguousarray(crop if crop.dtype == np.uint8 else crop.astype(np.float32))
+        out = cv2.warpAffine(src, m, (self.size, self.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.astype(np.float32) * np.float32(1.0 / 255.0) if out.dtype == np.uint8 else out
 
 
 def box_frame(box, size, margin):
@@ -47,8 +65,41 @@ def box_frame(box, size, margin):
     return Frame(scale, (size / 2 - scale * cx, size / 2 - scale * cy), size)
 
 
+def check_image(image):
+    """Check an image for fitting: (H, W) grey or (H, W, 3) RGB, uint8 or float in [0, 1].
+
+    Grey and colour images of any size are accepted; colour is averaged to grey and
+    uint8 divided by 255 where the face is resampled (:meth:`Frame.warp`).
+
+    Returns
+    -------
+    numpy.ndarray
+        The image, unchanged.
+
+    Raises
+    ------
+    ValueError
+        For an empty or tiny image, a wrong shape or dtype, or float values that are
+        non-finite or outside [0, 1].
+    """
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"image: expected (H, W) grey or (H, W, 3) RGB, got shape {image.shape}")
+    if image.shape[0] < 8 or image.shape[1] < 8:
+        raise ValueError(f"image: too small ({image.shape[1]}x{image.shape[0]} px)")
+    if image.dtype == np.uint8:
+        return image
+    if image.dtype.kind != "f":
+        raise ValueError(f"image: expected uint8 or float, got {image.dtype}")
+    if not np.all(np.isfinite(image)):
+        raise ValueError("image: non-finite values")
+    if image.max() > 1.0 + 1e-6 or image.min() < -1e-6:
+        raise ValueError("image: a float image must hold values in [0, 1]")
+    return image
+
+
 def to_gray(image):
-    """A grey float32 image in [0, 1] from (H, W) or (H, W, 3) uint8 or float (documented conversion).
+    """A grey float32 image in [0, 1] from (H, W) or (H, W, 3) uint8 or float (see :func:`check_image`).
 
     Raises
     ------

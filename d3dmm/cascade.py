@@ -91,13 +91,13 @@ class Cascade:
         residual = (initial_landmarks - points) / self.size
         return np.concatenate([d.reshape(-1), np.nan_to_num(residual).reshape(-1)])
 
-    def run(self, model, gray, alpha_std, pose, initial_landmarks, constants=None):
+    def run(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
         """Apply the stages.
 
         Parameters
         ----------
         model : MorphableModel
-        gray : (H, W) float32
+        image : (H, W) or (H, W, 3), uint8 or float in [0, 1]
         alpha_std : (n_shape,) float
         pose : WeakPerspectivePose, image pixels
         initial_landmarks : (L, 2) float, image pixels (NaN allowed)
@@ -109,7 +109,7 @@ class Cascade:
         """
         constants = constants or self.prepare(model)
         frame = self.frame(pose)
-        hog = HogImage(frame.warp(gray))
+        hog = HogImage(frame.warp(image))
         lm_c = frame.to_canonical(initial_landmarks)
         params = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])
         history = [(alpha_std.copy(), pose)]

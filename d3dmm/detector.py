@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .canonical import box_frame, to_gray
+from .canonical import box_frame, check_image
 from .hog import HogImage
 from .landmarks import N_LANDMARKS
 
@@ -39,10 +39,10 @@ class LandmarkDetector:
         """(d,) float: HOG at the shape's points (canonical px)."""
         return hog.descriptors(shape, self.cell_px, self.n_cells).reshape(-1)
 
-    def run(self, gray, box, stages=None):
+    def run(self, image, box, stages=None):
         """Canonical landmark estimates after each stage: list of (L, 2), first the start."""
         frame = box_frame(box, self.size, self.margin)
-        hog = HogImage(frame.warp(gray))
+        hog = HogImage(frame.warp(image))
         shape = self.mean_shape.copy()
         history = [shape.copy()]
         for w, b in self.stages[: stages if stages is not None else len(self.stages)]:
@@ -52,7 +52,7 @@ class LandmarkDetector:
 
     def detect(self, image, box):
         """Landmarks ``(68, 2)`` in image pixels (NaN for those it does not predict)."""
-        frame, history = self.run(to_gray(image), box)
+        frame, history = self.run(check_image(image), box)
         out = np.full((N_LANDMARKS, 2), np.nan)
         out[self.indices] = frame.to_image(history[-1])
         return out

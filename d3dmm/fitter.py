@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .canonical import to_gray
+from .canonical import check_image, to_gray
 from .cascade import Cascade
 from .detector import LandmarkDetector
 from .fileio import NpzReader, save_npz
@@ -129,11 +129,11 @@ class Fitter:
         -------
         FitResult
         """
-        gray = to_gray(image)
-        h, w = gray.shape
+        image = check_image(image)
+        h, w = image.shape[:2]
         if landmarks is None:
-            box = self._box(gray) if box is None else _checked_box(box, w, h)
-            landmarks = self.detector.detect(gray, box)
+            box = self._box(image) if box is None else _checked_box(box, w, h)
+            landmarks = self.detector.detect(image, box)
         else:
             landmarks = np.asarray(landmarks, dtype=float)
             if landmarks.shape != (N_LANDMARKS, 2):
@@ -141,12 +141,12 @@ class Fitter:
             if np.isinf(landmarks).any():
                 raise ValueError("landmarks: infinite values (use NaN for unknown)")
         pose = self.initial_pose(landmarks)
-        history = self.cascade.run(self.model, gray, np.zeros(self.cascade.n_shape), pose, landmarks,
+        history = self.cascade.run(self.model, image, np.zeros(self.cascade.n_shape), pose, landmarks,
                                    self._constants)
         alpha_std, pose = history[-1]
         alpha = np.zeros(self.model.n_components)
         alpha[: len(alpha_std)] = alpha_std * self.model.std[: len(alpha_std)]
-        shape = self.model.instance(alpha)
+        shape = self.model.instance(alpha[: len(alpha_std)])
         rotated = shape @ pose.rotation.T
         vertices = np.column_stack([pose.scale * rotated[:, :2] + [pose.tx, pose.ty], pose.scale * rotated[:, 2]])
         projected = np.full((N_LANDMARKS, 2), np.nan)
@@ -162,9 +162,10 @@ class Fitter:
         return [self.fit(img, lm, bx) for img, lm, bx in zip(images, landmarks, boxes)]
 
     @staticmethod
-    def _box(gray):
+    def _box(image):
         import cv2
 
+        gray = to_gray(image)
         cascade = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_default.xml")
         faces = cascade.detectMultiScale((gray * 255).astype(np.uint8), scaleFactor=1.1, minNeighbors=4)
         if len(faces) == 0:

@@ -53,8 +53,10 @@ class HogImage:
         channels = orientation_channels(gray)
         h, w = channels.shape[:2]
         self.shape = (h, w)
+        # float64 sums: float32 would lose the small cells' precision in the large totals.
         self.integral = np.zeros((h + 1, w + 1, N_BINS), np.float64)
-        self.integral[1:, 1:] = channels.cumsum(axis=0).cumsum(axis=1)
+        np.cumsum(channels, axis=0, dtype=np.float64, out=self.integral[1:, 1:])
+        np.cumsum(self.integral[1:, 1:], axis=1, out=self.integral[1:, 1:])
 
     def cells(self, points, cell_px, n_cells):
         """Mean orientation histograms of the ``n_cells x n_cells`` cells centred on each point.

@@ -19,7 +19,7 @@ def _initial(points3d, points2d):
     return float(np.mean(sv)), rot, cam[3]
 
 
-def fit_pose(points3d, points2d, weights=None, iterations=10):
+def fit_pose(points3d, points2d, weights=None, iterations=6):
     """The weak-perspective pose projecting ``points3d`` onto ``points2d``.
 
     Parameters
@@ -59,10 +59,10 @@ def fit_pose(points3d, points2d, weights=None, iterations=10):
         j[:, 0, 4] = 1.0
         j[:, 1, 5] = 1.0
         j = j.reshape(-1, 6) * sw[:, None]
-        step, *_ = np.linalg.lstsq(j, r * sw, rcond=None)
+        step = np.linalg.solve(j.T @ j, j.T @ (r * sw))
         log_s += step[0]
         rot = rotvec_to_matrix(step[1:4]) @ rot
         t = t + step[4:6]
-        if np.abs(step).max() < 1e-10:
+        if np.abs(step).max() < 1e-9:
             break
     return WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]), 0.0)

@@ -53,8 +53,8 @@ class CascadeTrainer:
         Parameters
         ----------
         model : MorphableModel
-        grays : list of (H, W) float32
-            One grey image per training sample (augmented copies may share one array).
+        grays : list of (H, W) or (H, W, 3) arrays, uint8 or float in [0, 1]
+            One image per training sample (augmented copies may share one array).
         starts, targets : list of ((n_shape,) float, WeakPerspectivePose)
             Start and target per sample: shape coefficients in standard deviations and
             the pose in image pixels.

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.canonical import box_frame, landmark_box, to_gray
+from d3dmm.canonical import box_frame, check_image, landmark_box
 from d3dmm.detector import LandmarkDetector
 from d3dmm.hog import HogImage
 
@@ -70,10 +70,10 @@ class DetectorTrainer:
             raise ValueError("detector: fewer than 4 landmarks are defined in every training image")
         grays, truths, groups = [], [], []
         for img, lm, ident in zip(images, landmarks, identities):
-            gray = to_gray(img)
+            img = check_image(img)
             for _ in range(self.perturbations):
                 frame = box_frame(disturb_box(landmark_box(lm[indices]), rng), self.size, self.margin)
-                grays.append(frame.warp(gray))
+                grays.append(frame.warp(img))
                 truths.append(frame.to_canonical(lm[indices]))
                 groups.append(ident)
         truths = np.array(truths)

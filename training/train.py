@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from d3dmm.canonical import landmark_box, to_gray
+from d3dmm.canonical import landmark_box
 from d3dmm.config import CascadeConfig
 from d3dmm.fitter import Fitter
 from d3dmm.posefit import fit_pose
@@ -68,10 +68,9 @@ def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shif
     mean_lm = fitter_model.landmarks()
     out = []
     for i, s in enumerate(samples):
-        gray = to_gray(s.image)
         box = landmark_box(s.landmarks[detector.indices])
         for _ in range(n):
-            lm = detector.detect(gray, disturb_box(box, rng, box_scale, box_shift))
+            lm = detector.detect(s.image, disturb_box(box, rng, box_scale, box_shift))
             use = detector.indices[np.isin(detector.indices, fitter_model.defined_landmarks)]
             out.append((i, lm, fit_pose(mean_lm[use], lm[use])))
     return out
@@ -93,14 +92,13 @@ def train_fitter(model, samples, targets, config=None, progress=True):
     det.fit([s.image for s in samples], np.array([s.landmarks for s in samples]), [s.identity for s in samples])
     t1 = time.perf_counter()
     starts = initialisations(model, det.detector_, samples, c.augmentations, rng, c.box_scale, c.box_shift)
-    grays = [to_gray(s.image) for s in samples]
     t2 = time.perf_counter()
     k = min(c.shape_components, model.n_components)
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
                              progress=progress)
     trainer.fit(
         model,
-        [grays[i] for i, _, _ in starts],
+        [samples[i].image for i, _, _ in starts],
         [(np.zeros(k), pose) for _, _, pose in starts],
         [(targets[i][0][:k] / model.std[:k], targets[i][1]) for i, _, _ in starts],
         np.array([lm for _, lm, _ in starts]),
