@@ -30,8 +30,10 @@ demo: $(STAMP)
 test: $(TEST_STAMP)
 	$(PY) -m pytest
 
-bench: $(STAMP)
+bench: $(TEST_STAMP)
 	$(PY) benchmarks/bench_synth.py --quick
+	$(PY) benchmarks/bench_registration.py --quick
+	$(PY) benchmarks/bench_fit.py --quick
 
 clean:
 	rm -rf demo_out
