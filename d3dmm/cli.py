@@ -127,8 +127,24 @@ def _cmd_fit(args):
     for path in args.images:
         stem = out / Path(path).stem
         try:
-            image = _read_image(path)
-            result = fitter.fit(image, box=box)
+            image_box = box
+            truth = ""
+            if str(path).endswith(".npz"):
+                # A sample file: its image, and a face box from its landmarks.
+                from .canonical import landmark_box
+                from .sample import load_sample
+
+                sample = load_sample(path)
+                image = sample.image
+                image_box = box or landmark_box(sample.landmarks)
+                if sample.pose is not None:
+                    from .pose import WeakPerspectivePose
+
+                    t_yaw, t_pitch, t_roll = WeakPerspectivePose.from_vector(sample.pose).euler
+                    truth = f" (true {t_yaw:.1f} {t_pitch:.1f} {t_roll:.1f})"
+            else:
+                image = _read_image(path)
+            result = fitter.fit(image, box=image_box)
             export_mesh(stem.with_suffix(".ply"), result.vertices, result.triangles)
             depth = result.depth_image(image.shape[:2])
             with atomic_path(stem.with_suffix(".npy")) as tmp:
@@ -144,7 +160,7 @@ def _cmd_fit(args):
             write_json(stem.with_suffix(".json"), {"image": str(path), "yaw_deg": yaw, "pitch_deg": pitch,
                                                    "roll_deg": roll, "alpha_mm": result.alpha.tolist(),
                                                    "pose": result.pose.full_vector.tolist()})
-            print(f"{path}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}")
+            print(f"{path}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")
         except ValueError as exc:
             failed += 1
             print(f"{path}: error: {exc}", file=sys.stderr)
@@ -211,7 +227,7 @@ def build_parser():
     p = sub.add_parser("fit", help="fit images with a trained fitter",
                        description="Writes per image: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
                                    "scale JSON), landmarks (.pts), _overlay.png and a .json with the pose.")
-    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="image files, or sample .npz files (their landmarks give the box)")
     p.add_argument("--fitter", required=True, metavar="PATH", help="a fitter from d3dmm train")
     p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: OpenCV's face detector)")
     p.add_argument("--out", required=True, metavar="DIR")
