@@ -104,6 +104,9 @@ class Fitter:
         self.cascade = cascade
         self.meta = dict(meta or {})
         self._constants = cascade.prepare(model)
+        k = cascade.n_shape
+        # The result's shape needs only the regressed components: keep them contiguous.
+        self._basis_k = np.ascontiguousarray(model.basis[:, :k] * model.std[:k])
 
     # -- fitting ---------------------------------------------------------------
     def initial_pose(self, landmarks):
@@ -146,7 +149,7 @@ class Fitter:
         alpha_std, pose = history[-1]
         alpha = np.zeros(self.model.n_components)
         alpha[: len(alpha_std)] = alpha_std * self.model.std[: len(alpha_std)]
-        shape = self.model.instance(alpha[: len(alpha_std)])
+        shape = self.model.mean + (self._basis_k @ alpha_std).reshape(-1, 3)
         rotated = shape @ pose.rotation.T
         vertices = np.column_stack([pose.scale * rotated[:, :2] + [pose.tx, pose.ty], pose.scale * rotated[:, 2]])
         projected = np.full((N_LANDMARKS, 2), np.nan)

@@ -10,6 +10,7 @@ bins, cell means), and the tests check the cells against it.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 N_BINS = 9
@@ -54,9 +55,7 @@ class HogImage:
         h, w = channels.shape[:2]
         self.shape = (h, w)
         # float64 sums: float32 would lose the small cells' precision in the large totals.
-        self.integral = np.zeros((h + 1, w + 1, N_BINS), np.float64)
-        np.cumsum(channels, axis=0, dtype=np.float64, out=self.integral[1:, 1:])
-        np.cumsum(self.integral[1:, 1:], axis=1, out=self.integral[1:, 1:])
+        self.integral = cv2.integral(channels, sdepth=cv2.CV_64F)
 
     def cells(self, points, cell_px, n_cells):
         """Mean orientation histograms of the ``n_cells x n_cells`` cells centred on each point.
@@ -78,12 +77,12 @@ class HogImage:
         offsets = np.arange(n_cells + 1) * cell_px
         x_edges = np.clip(np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets, 0, w)
         y_edges = np.clip(np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets, 0, h)
-        ii = self.integral
-        ys0, ys1 = y_edges[:, :-1, None], y_edges[:, 1:, None]
-        xs0, xs1 = x_edges[:, None, :-1], x_edges[:, None, 1:]
-        sums = ii[ys1, xs1] - ii[ys0, xs1] - ii[ys1, xs0] + ii[ys0, xs0]
-        area = np.maximum((ys1 - ys0) * (xs1 - xs0), 1)[..., None]
-        return sums / area
+        # One gather of the (n_cells + 1)^2 cell corners per point, then differences.
+        corners = self.integral[y_edges[:, :, None], x_edges[:, None, :]]  # (L, n+1, n+1, 9)
+        sums = corners[:, 1:, 1:] - corners[:, :-1, 1:] - corners[:, 1:, :-1] + corners[:, :-1, :-1]
+        dy = np.diff(y_edges, axis=1)[:, :, None]
+        dx = np.diff(x_edges, axis=1)[:, None, :]
+        return sums / np.maximum(dy * dx, 1)[..., None]
 
     def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
         """HOG descriptors ``(L, n_cells^2 * 9)``: the cells round each point, L2-Hys normalised."""

@@ -15,12 +15,27 @@ from scipy.spatial.transform import Rotation
 def rotvec_to_matrix(rotvec):
     """Rotation vector(s) ``(..., 3)`` in radians to matrices ``(..., 3, 3)``."""
     rotvec = np.asarray(rotvec, dtype=float)
+    if rotvec.shape == (3,):
+        # Rodrigues' formula: one vector is the fitter's hot path, where scipy's overhead dominates.
+        theta = float(np.sqrt(rotvec @ rotvec))
+        k = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]])
+        if theta < 1e-8:
+            return np.eye(3) + k + 0.5 * k @ k
+        return np.eye(3) + (np.sin(theta) / theta) * k + ((1.0 - np.cos(theta)) / theta**2) * (k @ k)
     return Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(rotvec.shape[:-1] + (3, 3))
 
 
 def matrix_to_rotvec(matrix):
     """Rotation matrices ``(..., 3, 3)`` to rotation vectors ``(..., 3)`` in radians."""
     matrix = np.asarray(matrix, dtype=float)
+    if matrix.shape == (3, 3):
+        # One matrix away from 180 degrees: the closed form (the fitter's hot path).
+        cos = (np.trace(matrix) - 1.0) / 2.0
+        if cos > -0.99:
+            theta = float(np.arccos(min(1.0, cos)))
+            vee = np.array([matrix[2, 1] - matrix[1, 2], matrix[0, 2] - matrix[2, 0], matrix[1, 0] - matrix[0, 1]])
+            factor = 0.5 if theta < 1e-8 else theta / (2.0 * np.sin(theta))
+            return factor * vee
     return Rotation.from_matrix(matrix.reshape(-1, 3, 3)).as_rotvec().reshape(matrix.shape[:-2] + (3,))
 
 
