@@ -134,7 +134,7 @@ class CascadeConfig:
     box_shift: float = 0.1  # and shifted by up to +- this of their size
     min_improvement: float = 0.01
     held_out_fraction: float = 0.2  # identities that choose lambda and stop the cascade
-    lambdas: list = field(default_factory=lambda: [10.0, 100.0, 1000.0, 10000.0, 100000.0])
+    lambdas: list = field(default_factory=lambda: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0])
     detector_stages: int = 4
     detector_perturbations: int = 4
     seed: int = 0

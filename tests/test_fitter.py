@@ -118,3 +118,16 @@ def test_bad_fit_input(trained, kwargs, message):
     args.update(kwargs)
     with pytest.raises(ValueError, match=message):
         fitter.fit(args.pop("image"), **args)
+
+
+def test_fit_stage_matches_ridge_on_all_training_rows():
+    from training.ridge import fit_stage
+
+    rng = np.random.default_rng(2)
+    x, y = rng.normal(size=(60, 200)), rng.normal(size=(60, 2))
+    train = np.arange(60) < 45
+    w, b, lam, errors = fit_stage(x, y, train, ~train, [0.1, 10.0], np.ones(2))
+    w_ref, b_ref = ridge_fit(x[train], y[train], lam)
+    np.testing.assert_allclose(w, w_ref, atol=1e-4)  # float32 Gram matrix
+    np.testing.assert_allclose(b, b_ref, atol=1e-4)
+    assert len(errors) == 2 and lam == [0.1, 10.0][int(np.argmin(errors))]

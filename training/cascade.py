@@ -8,7 +8,7 @@ from tqdm import tqdm
 from d3dmm.cascade import Cascade, to_canonical_pose
 from d3dmm.hog import HogImage
 
-from .ridge import group_split, ridge_fit, select_lambda
+from .ridge import fit_stage, group_split
 
 
 class CascadeTrainer:
@@ -91,8 +91,7 @@ class CascadeTrainer:
             x = np.array([cascade.features(HogImage(c), constants, p, lm) for c, p, lm in zip(canon, current, lms)],
                          dtype=np.float32)
             y = goal - current
-            lam, _ = select_lambda(x, y, train, held, list(self.lambdas), scale)
-            w, b = ridge_fit(x[train], y[train], lam)
+            w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed)
             updated = current + x @ w + b
             stage_errors = self._errors(updated, goal, scale, train, held)
             if stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:

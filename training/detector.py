@@ -8,7 +8,7 @@ from d3dmm.canonical import box_frame, check_image, landmark_box
 from d3dmm.detector import LandmarkDetector
 from d3dmm.hog import HogImage
 
-from .ridge import group_split, ridge_fit, select_lambda
+from .ridge import fit_stage, group_split
 
 
 def disturb_box(box, rng, scale=0.1, shift=0.1):
@@ -91,8 +91,7 @@ class DetectorTrainer:
             y = (truths - current).reshape(len(truths), -1)
             # Stages learn from the training identities only; the held-out ones choose lambda
             # and report honestly how a stage does on faces it never saw.
-            lam, _ = select_lambda(x, y, train, held, list(self.lambdas), scale=1.0)
-            w, b = ridge_fit(x[train], y[train], lam)
+            w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), np.ones(y.shape[1]), seed=self.seed)
             current = current + (x @ w + b).reshape(current.shape)
             detector.stages.append((w, b))
             chosen.append(lam)

@@ -73,3 +73,55 @@ def select_lambda(x, y, train, held_out, lambdas, scale):
         r = (y[held_out] - (x[held_out] @ w + b)) / scale
         errors.append(float(np.mean(r**2)))
     return lambdas[int(np.argmin(errors))], errors
+
+
+def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0):
+    """One cascade stage's regression: lambda chosen on held-out rows, fitted on training rows.
+
+    In the dual case the Gram matrices are computed once (in float32, the costly
+    part) and shared by every lambda; lambda is chosen on at most ``max_select``
+    training rows, which keeps the choice cheap when there are thousands.
+
+    Parameters
+    ----------
+    x : (n, d) float
+    y : (n, m) float
+    train, held_out : (n,) bool
+    lambdas : sequence of float
+    scale : (m,) float
+        Target spreads; the error is the mean squared residual in these units.
+
+    Returns
+    -------
+    w : (d, m) float
+    b : (m,) float
+    lam : float
+    errors : list of float
+        Held-out error per lambda (of the fit on the selection rows).
+    """
+    x = np.asarray(x, dtype=np.float32)
+    y = np.asarray(y, dtype=np.float64)
+    tr, ho = np.flatnonzero(train), np.flatnonzero(held_out)
+    mx = x[tr].mean(axis=0)
+    my = y[tr].mean(axis=0)
+    if len(tr) >= x.shape[1]:
+        lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale)
+        w, b = ridge_fit(x[tr], y[tr], lam)
+        return w, b, lam, errors
+    xc = x - mx
+    sel = tr
+    if len(tr) > max_select:
+        sel = np.sort(np.random.default_rng(seed).choice(tr, max_select, replace=False))
+    k_sel = (xc[sel] @ xc[sel].T).astype(np.float64)
+    k_held = (xc[ho] @ xc[sel].T).astype(np.float64)
+    errors = []
+    for lam in lambdas:
+        a = cho_solve(cho_factor(k_sel + lam * np.eye(len(sel)), lower=True, check_finite=False), y[sel] - my,
+                      check_finite=False)
+        errors.append(float(np.mean(((y[ho] - (k_held @ a + my)) / scale) ** 2)))
+    lam = float(lambdas[int(np.argmin(errors))])
+    k_tr = (xc[tr] @ xc[tr].T).astype(np.float64)
+    a = cho_solve(cho_factor(k_tr + lam * np.eye(len(tr)), lower=True, check_finite=False), y[tr] - my,
+                  check_finite=False)
+    w = (xc[tr].T.astype(np.float64) @ a)
+    return w, my - mx.astype(np.float64) @ w, lam, errors
