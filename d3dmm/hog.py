@@ -14,6 +14,8 @@ import cv2
 import numpy as np
 
 N_BINS = 9
+# cos of the inner bin edges 20, 40, ..., 160 degrees (decreasing).
+_EDGE_COS = np.cos(np.deg2rad(np.arange(1, N_BINS) * 180.0 / N_BINS))
 
 
 def orientation_channels(gray):
@@ -35,8 +37,14 @@ def orientation_channels(gray):
     g_row[1:-1] = gray[2:] - gray[:-2]
     g_col[:, 1:-1] = gray[:, 2:] - gray[:, :-2]
     magnitude = np.hypot(g_row, g_col)
-    angle = np.rad2deg(np.arctan2(g_row, g_col)) % 180.0
-    bins = np.minimum((angle * (N_BINS / 180.0)).astype(np.int32), N_BINS - 1)
+    # The unsigned orientation, without arctan2: fold each gradient into the upper half
+    # plane, where the angle falls as its cosine rises, and count the bin edges passed.
+    flip = (g_row < 0) | ((g_row == 0) & (g_col < 0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.where(flip, -g_col, g_col) / magnitude
+    cos = np.nan_to_num(cos, nan=1.0)
+    bins = np.searchsorted(-_EDGE_COS, -cos, side="right").astype(np.int32)
+    bins = np.minimum(bins, N_BINS - 1)
     out = np.zeros(gray.shape + (N_BINS,), np.float32)
     np.put_along_axis(out, bins[..., None], magnitude[..., None], axis=2)
     return out

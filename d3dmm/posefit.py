@@ -19,7 +19,7 @@ def _initial(points3d, points2d):
     return float(np.mean(sv)), rot, cam[3]
 
 
-def fit_pose(points3d, points2d, weights=None, iterations=6):
+def fit_pose(points3d, points2d, weights=None, iterations=4):
     """The weak-perspective pose projecting ``points3d`` onto ``points2d``.
 
     Parameters

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +20,15 @@ from .cascade import CascadeTrainer
 from .detector import DetectorTrainer, disturb_box
 
 
+@dataclass(frozen=True, eq=False)
+class TrainingImage:
+    """What training needs of a sample: its image, landmarks and identity (not its depth)."""
+
+    image: np.ndarray
+    landmarks: np.ndarray
+    identity: str
+
+
 def load_training_set(data_dir, targets_dir=None, progress=True):
     """Samples of a data set and their regression targets.
 
@@ -32,7 +41,8 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
 
     Returns
     -------
-    samples : list of Sample
+    samples : list of TrainingImage
+        Depth and ground truth are dropped on loading, so thousands fit in memory.
     targets : list of ((k,) float mm, WeakPerspectivePose)
     """
     from d3dmm.pose import WeakPerspectivePose
@@ -52,7 +62,7 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
             if sample.alpha is None or sample.pose is None:
                 raise ValueError(f"{entry['file']}: no ground truth; pass the registration targets (--targets)")
             targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
-        samples.append(sample)
+        samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity))
     if not samples:
         raise ValueError(f"{data_dir}: no sample with a target")
     return samples, targets
