@@ -40,7 +40,7 @@ class RegistrationResult:
     ----------
     vertices : (n, 3) float, camera-frame mm
         The registered template, in correspondence with the model.
-    observed : (n, 1) bool
+    observed : (n,) bool
         Vertices whose final target was a scan point (False: filled from the model or
         by stiffness).
     alpha : (k,) float, mm
@@ -150,8 +150,6 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
     system = NICPSystem(start, model.triangles)
     vertices = start
     diagnostics = []
-    accepted = np.zeros(model.n_vertices, dtype=bool)
-    distance = np.zeros(model.n_vertices)
     lm_mask = np.zeros(model.n_vertices, dtype=bool)
     lm_mask[lm_ids] = True
     lm_target_full = np.zeros((model.n_vertices, 3))
@@ -189,8 +187,7 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
                 "residual_mm": float(np.mean(distance[accepted])) if accepted.any() else None,
             })
     # The final matches decide which vertices count as observed.
-    normals = vertex_normals(vertices, model.triangles)
-    targets, accepted, distance = scan.match(vertices, normals, matching)
+    _, accepted, distance = scan.match(vertices, vertex_normals(vertices, model.triangles), matching)
     target_fit = fit_model(model, all_ids, vertices, lam=c.target_lambda_mm2,
                            n_components=c.target_components or None, init=fit)
     fitted = target_fit.vertices(model)

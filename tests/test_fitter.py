@@ -6,6 +6,7 @@ import pytest
 from d3dmm.canonical import landmark_box
 from d3dmm.config import CascadeConfig, Config
 from d3dmm.fitter import Fitter
+import d3dmm
 from d3dmm.sample import load_sample
 from training.detector import disturb_box
 from training.ridge import ridge_fit
@@ -68,7 +69,7 @@ def test_fit_improves_on_the_detector(trained):
 def test_save_load_round_trip(trained, tmp_path):
     fitter, _, test = trained
     fitter.save(tmp_path / "f.npz")
-    again = Fitter.load(tmp_path / "f.npz")
+    again = d3dmm.Fitter.load(tmp_path / "f.npz")
     s = load_sample(test / "samples" / "000000.npz")
     box = landmark_box(s.landmarks)
     a, b = fitter.fit(s.image, box=box), again.fit(s.image, box=box)
