@@ -118,7 +118,12 @@ def _cmd_fit(args):
     from .mesh_io import export_mesh
     from .pts import write_pts
 
-    fitter = Fitter.load(args.fitter)
+    if args.fitter:
+        fitter = Fitter.load(args.fitter)
+    else:
+        from training.default_fitter import default_fitter
+
+        fitter = default_fitter()
     box = None
     if args.box:
         box = tuple(float(v) for v in args.box.split(","))
@@ -228,7 +233,9 @@ def build_parser():
                        description="Writes per image: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
                                    "scale JSON), landmarks (.pts), _overlay.png and a .json with the pose.")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files, or sample .npz files (their landmarks give the box)")
-    p.add_argument("--fitter", required=True, metavar="PATH", help="a fitter from d3dmm train")
+    p.add_argument("--fitter", metavar="PATH",
+                   help="a fitter from d3dmm train (default: the built-in model's, built on first use in about a "
+                        "minute and cached)")
     p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: OpenCV's face detector)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)

@@ -132,3 +132,18 @@ def test_fit_stage_matches_ridge_on_all_training_rows():
     np.testing.assert_allclose(w, w_ref, atol=1e-4)  # float32 Gram matrix
     np.testing.assert_allclose(b, b_ref, atol=1e-4)
     assert len(errors) == 2 and lam == [0.1, 10.0][int(np.argmin(errors))]
+
+
+def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
+    import training.default_fitter as df
+
+    monkeypatch.setenv("D3DMM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(df, "IDENTITIES", 6)
+    first = df.default_fitter(progress=False)
+    path = df.default_fitter_path()
+    assert path.is_file() and path.parent == tmp_path / "fitters"
+    stamp = path.stat().st_mtime_ns
+    again = df.default_fitter(progress=False)
+    assert path.stat().st_mtime_ns == stamp
+    np.testing.assert_array_equal(first.cascade.stages[0][0], again.cascade.stages[0][0])
+    assert again.meta["default_fitter"]["targets"] == "synthetic ground truth"
