@@ -1,0 +1,89 @@
+"""The evaluation protocol's error: depth RMSE of a fit against a scan (section 4 of the paper).
+
+The fitted shape, placed by its pose in the sample's camera, is rendered to a depth
+image and compared with the scan's depth over its valid pixels inside the true face
+region (holes ignored). Region masks come from the true surface's region labels.
+Where the fitted surface does not cover such a pixel, the nearest covered fitted depth
+is taken, so a smaller face gains nothing; the covered fraction is reported. The
+depth offset that weak perspective cannot know is removed once per sample: the
+median of (fitted - scan) over the face pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .metrics import fitted_depth, region_masks, rmse
+
+
+@dataclass(frozen=True)
+class DepthError:
+    """Per-sample depth errors, mm.
+
+    Attributes
+    ----------
+    face, facial_component : float
+        RMSE against the scan's valid depth.
+    face_complete, facial_component_complete : float
+        RMSE against the complete depth (synthetic samples; NaN otherwise).
+    coverage : float
+        Fraction of the evaluated face pixels the fitted surface covers.
+    offset_mm : float
+        The removed depth offset.
+    pixels : int
+        Face pixels evaluated.
+    """
+
+    face: float
+    facial_component: float
+    face_complete: float
+    facial_component_complete: float
+    coverage: float
+    offset_mm: float
+    pixels: int
+
+
+def depth_error(model, fitted_vertices, sample, region_vertices=None):
+    """Score a fit against a sample with the protocol above.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    fitted_vertices : (n, 3) float, mm, the sample's camera frame
+    sample : Sample
+    region_vertices : (n, 3) float, optional
+        The true surface whose region labels define the masks; default the sample's
+        ``vertices`` (synthetic ground truth). For a real scan, pass its registered template.
+
+    Returns
+    -------
+    DepthError
+    """
+    truth = sample.vertices if region_vertices is None else region_vertices
+    if truth is None:
+        raise ValueError("depth_error: the sample has no true vertices; pass region_vertices (its registered template)")
+    shape = sample.points.shape[:2]
+    masks = region_masks(truth, model.triangles, model.regions, shape, sample.pixels_per_mm)
+    scan = sample.depth.astype(float)
+    face = masks["face"] & np.isfinite(scan)
+    if not face.any():
+        raise ValueError("depth_error: no valid scan pixel inside the face region")
+    fitted, covered = fitted_depth(fitted_vertices, model.triangles, shape, sample.pixels_per_mm)
+    offset = float(np.median((fitted - scan)[face]))
+    fitted = fitted - offset
+    component = masks["facial_component"] & np.isfinite(scan)
+    complete = sample.depth_complete
+    if complete is not None:
+        complete = complete.astype(float)
+        face_c = masks["face"] & np.isfinite(complete)
+        comp_c = masks["facial_component"] & np.isfinite(complete)
+        face_complete, comp_complete = rmse(fitted, complete, face_c), rmse(fitted, complete, comp_c)
+    else:
+        face_complete = comp_complete = float("nan")
+    return DepthError(
+        face=rmse(fitted, scan, face), facial_component=rmse(fitted, scan, component),
+        face_complete=face_complete, facial_component_complete=comp_complete,
+        coverage=float(covered[face].mean()), offset_mm=offset, pixels=int(face.sum()),
+    )
