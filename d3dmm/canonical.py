@@ -99,28 +99,11 @@ def check_image(image):
 
 
 def to_gray(image):
-    """A grey float32 image in [0, 1] from (H, W) or (H, W, 3) uint8 or float (see :func:`check_image`).
-
-    Raises
-    ------
-    ValueError
-        For an empty image, a wrong shape or dtype, or non-finite values.
-    """
-    image = np.asarray(image)
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
-        raise ValueError(f"image: expected (H, W) grey or (H, W, 3) RGB, got shape {image.shape}")
-    if image.shape[0] < 8 or image.shape[1] < 8:
-        raise ValueError(f"image: too small ({image.shape[1]}x{image.shape[0]} px)")
+    """A grey float32 image in [0, 1] from (H, W) or (H, W, 3) uint8 or float (see :func:`check_image`)."""
+    image = check_image(image)
+    gray = image.astype(np.float32)
     if image.dtype == np.uint8:
-        gray = image.astype(np.float32) / 255.0
-    elif image.dtype.kind == "f":
-        if not np.all(np.isfinite(image)):
-            raise ValueError("image: non-finite values")
-        gray = image.astype(np.float32)
-        if gray.max() > 1.0 + 1e-6 or gray.min() < -1e-6:
-            raise ValueError("image: a float image must hold values in [0, 1]")
-    else:
-        raise ValueError(f"image: expected uint8 or float, got {image.dtype}")
+        gray *= np.float32(1.0 / 255.0)
     if gray.ndim == 3:
         gray = gray[..., :3].mean(axis=2) if gray.shape[2] >= 3 else gray[..., 0]
     return np.ascontiguousarray(gray)

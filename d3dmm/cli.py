@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from ._version import __version__
 
@@ -89,7 +90,7 @@ def _cmd_train(args):
     from training.train import load_training_set, train_fitter
 
     samples, targets = load_training_set(args.data, args.targets)
-    model = load_model(args.model) if args.model else load_model(__import__("pathlib").Path(args.data) / "model.npz")
+    model = load_model(args.model if args.model else Path(args.data) / "model.npz")
     fitter, report = train_fitter(model, samples, targets, config.cascade)
     fitter.save(args.out)
     print(json.dumps({"out": args.out, "cascade_stages": len(fitter.cascade.stages),
@@ -109,8 +110,6 @@ def _read_image(path):
 
 
 def _cmd_fit(args):
-    from pathlib import Path
-
     import numpy as np
 
     from .fileio import atomic_path, write_json
