@@ -26,11 +26,11 @@ setup: $(STAMP)
 
 D3DMM := $(VENV)/bin/d3dmm
 
-# The main job end to end on the built-in synthetic data: data, registration targets,
-# a trained fitter, and fits of unseen faces. Every step resumes or is quick when rerun.
+# The main job on the built-in synthetic data: cross-validation (data, registration
+# targets, a fitter per fold, every method scored), then a fitter on all of it and fits
+# of unseen faces. Every step resumes or is quick when rerun.
 demo: $(STAMP)
-	$(D3DMM) synth --config configs/quick.toml --out demo_out/data --previews -j 2
-	$(D3DMM) register --config configs/quick.toml --data demo_out/data --out demo_out/targets -j 2
+	$(D3DMM) crossval --config configs/quick.toml --out demo_out
 	$(D3DMM) train --config configs/quick.toml --data demo_out/data --targets demo_out/targets --out demo_out/fitter.npz
 	$(D3DMM) synth --config configs/quick.toml --out demo_out/test --identities 3 --samples-per-identity 1 --seed 1
 	$(D3DMM) fit demo_out/test/samples/*.npz --fitter demo_out/fitter.npz --out demo_out/fits

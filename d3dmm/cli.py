@@ -190,6 +190,18 @@ def _write_depth_png(path, depth):
                                            "scale_mm": scale, "invalid_value": 0})
 
 
+def _cmd_crossval(args):
+    from .config import load_config
+
+    config = load_config(args.config)
+    from training.crossval import crossval, report_markdown
+
+    summary = crossval(config, args.out)
+    n = json.loads((Path(args.out) / "results.json").read_text())["n_samples"]
+    print(report_markdown(summary, n, config.evaluation.folds))
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="d3dmm", description="Discriminative 3D Morphable Model fitting.")
     parser.add_argument("--version", action="version", version=f"d3dmm {__version__}")
@@ -238,6 +250,13 @@ def build_parser():
     p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: OpenCV's face detector)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)
+
+    p = sub.add_parser("crossval", help="identity-disjoint cross-validation against the baselines",
+                       description="Generates and registers the data if needed (reusing what exists), then per fold "
+                                   "trains on the other identities and scores every method; resumable.")
+    _add_config(p)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_cmd_crossval)
 
     p = sub.add_parser("model", help="describe or export a morphable model",
                        description="Build or load a model, print its summary, optionally save it as .npz.")

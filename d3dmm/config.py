@@ -150,10 +150,21 @@ class CascadeConfig:
 
 @dataclass
 class EvaluationConfig:
-    """``[evaluation]``: no keys yet (the evaluation issue adds them)."""
+    """``[evaluation]``: identity-disjoint cross-validation."""
+
+    folds: int = 10
+    seed: int = 0
+    landmark_lambdas: list = field(default_factory=lambda: [1.0, 4.0, 16.0, 64.0, 256.0])  # px^2, chosen per fold
+    lambda_samples: int = 40  # training samples that choose the baseline's lambda in each fold
+    register_jobs: int = 2
 
     def validate(self, where):
-        pass
+        if self.folds < 2:
+            raise ValueError(f"{where} folds: expected at least 2, got {self.folds}")
+        if not self.landmark_lambdas or any(v <= 0 for v in self.landmark_lambdas):
+            raise ValueError(f"{where} landmark_lambdas: expected positive values, got {self.landmark_lambdas}")
+        _positive(where, "lambda_samples", self.lambda_samples)
+        _positive(where, "register_jobs", self.register_jobs)
 
 
 @dataclass

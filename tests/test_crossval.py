@@ -1,0 +1,66 @@
+import json
+
+import numpy as np
+import pytest
+
+from d3dmm.config import load_config
+from training.crossval import crossval, identity_folds
+
+CONFIG = """
+[model]
+identities = 20
+spacing_mm = 3.0
+[data]
+identities = 9
+samples_per_identity = 2
+height = 240
+width = 320
+pixels_per_mm = 0.9
+[cascade]
+stages = 2
+augmentations = 2
+detector_stages = 2
+detector_perturbations = 2
+[evaluation]
+folds = 3
+lambda_samples = 4
+"""
+
+
+def test_folds_are_identity_disjoint_and_deterministic():
+    ids = np.repeat([f"id{i}" for i in range(25)], 3)
+    folds = identity_folds(ids, 10, seed=4)
+    for ident in np.unique(ids):
+        assert len(set(folds[ids == ident])) == 1
+    assert set(folds) == set(range(10))
+    np.testing.assert_array_equal(folds, identity_folds(ids, 10, seed=4))
+    with pytest.raises(ValueError, match="5 identities cannot fill 10 folds"):
+        identity_folds(ids[:15], 10, seed=0)
+
+
+def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(CONFIG)
+    config = load_config(path)
+    out = tmp_path / "cv"
+    summary = crossval(config, out, progress=False)
+    results = json.loads((out / "results.json").read_text())
+    samples = [r["sample"] for r in results["samples"]]
+    assert len(samples) == len(set(samples)) == results["n_samples"] == 18
+    folds = {}
+    for r in results["samples"]:
+        folds.setdefault(r["identity"], set()).add(r["fold"])
+    assert all(len(f) == 1 for f in folds.values())
+    # The registration targets are the floor: far below every fitted method.
+    assert summary["targets"]["face"] < 0.5 * summary["landmark"]["face"]
+    assert summary["landmark"]["ratio_to_landmark"]["face"] == pytest.approx(1.0)
+    assert "| ours |" in (out / "report.md").read_text()
+    # Resume: a lost fold is recomputed, the others are kept.
+    kept = out / "folds" / "fold00.json"
+    stamp = kept.stat().st_mtime_ns
+    (out / "folds" / "fold01.json").unlink()
+    crossval(config, out, progress=False)
+    assert kept.stat().st_mtime_ns == stamp and (out / "folds" / "fold01.json").is_file()
+    config.evaluation.folds = 4
+    with pytest.raises(ValueError, match="other settings"):
+        crossval(config, out, progress=False)

@@ -1,0 +1,181 @@
+"""Identity-disjoint cross-validation of the fitter against the baselines (``d3dmm crossval``).
+
+Per fold, everything learned (landmark detector, cascade, the baseline's lambda) sees
+only the training identities; every sample is tested exactly once, from landmarks the
+fold's own detector finds in a disturbed face box, the same landmarks for every
+method. Each fold's results are written atomically as it finishes, so a crashed run
+resumes with the folds still missing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from d3dmm.canonical import landmark_box
+from d3dmm.fileio import write_json, write_text
+from d3dmm.model_io import load_model_npz
+from d3dmm.pose import WeakPerspectivePose
+from d3dmm.protocol import depth_error
+from d3dmm.sample import load_sample
+from d3dmm.targets import load_target
+
+from .baselines import landmark_linear_fit, mean_shape_fit
+from .detector import disturb_box
+from .train import TrainingImage, train_fitter
+
+METHODS = ("ours", "landmark", "mean_shape", "targets")
+REGIONS = ("face", "facial_component")
+
+
+def identity_folds(identities, n_folds, seed):
+    """Fold index per sample: identities shuffled with ``seed`` and dealt round the folds.
+
+    Raises
+    ------
+    ValueError
+        When there are fewer identities than folds.
+    """
+    identities = np.asarray(identities)
+    unique = np.unique(identities)
+    if len(unique) < n_folds:
+        raise ValueError(f"cross-validation: {len(unique)} identities cannot fill {n_folds} folds without overlap")
+    order = np.random.default_rng(seed).permutation(unique)
+    fold_of = {ident: i % n_folds for i, ident in enumerate(order)}
+    return np.array([fold_of[i] for i in identities])
+
+
+def _score(model, sample, alpha, pose):
+    return depth_error(model, pose.to_camera(model.instance(alpha), sample.pixels_per_mm), sample)
+
+
+def _pose_errors(pose, truth):
+    yaw, pitch, roll = np.subtract(pose.euler, truth.euler)
+    return {"yaw_deg": float(abs(yaw)), "pitch_deg": float(abs(pitch)), "roll_deg": float(abs(roll)),
+            "scale_rel": float(abs(pose.scale / truth.scale - 1))}
+
+
+def run_fold(model, files, targets, fold_of, fold, config, seed):
+    """Train on the other folds, test on this one; returns a JSON-serialisable record."""
+    train_idx = np.flatnonzero(fold_of != fold)
+    test_idx = np.flatnonzero(fold_of == fold)
+    train = [load_sample(files[i]) for i in train_idx]
+    images = [TrainingImage(s.image, s.landmarks, s.identity) for s in train]
+    fitter, report = train_fitter(model, images, [targets[i] for i in train_idx], config.cascade, progress=False)
+    rng = np.random.default_rng([seed, fold])
+    c = config.cascade
+    # The baseline's lambda: the lowest face RMSE on some training samples, from the detector's landmarks.
+    pick = rng.choice(len(train), min(config.evaluation.lambda_samples, len(train)), replace=False)
+    lam_scores = []
+    for lam in config.evaluation.landmark_lambdas:
+        errs = []
+        for i in pick:
+            s = train[i]
+            lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+            errs.append(_score(model, s, *landmark_linear_fit(model, lm, lam=lam)).face)
+        lam_scores.append(float(np.mean(errs)))
+    lam = float(config.evaluation.landmark_lambdas[int(np.argmin(lam_scores))])
+    del train
+    rows = []
+    for i in test_idx:
+        s = load_sample(files[i])
+        lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+        t0 = time.perf_counter()
+        ours = fitter.fit(s.image, landmarks=lm)
+        seconds = time.perf_counter() - t0
+        fits = {
+            "ours": (ours.alpha, ours.pose),
+            "landmark": landmark_linear_fit(model, lm, lam=lam),
+            "mean_shape": mean_shape_fit(model, lm),
+            "targets": targets[i],
+        }
+        truth = WeakPerspectivePose.from_vector(s.pose) if s.pose is not None else None
+        row = {"sample": str(files[i]), "identity": s.identity, "fold": int(fold), "ours_seconds": seconds}
+        for name, (alpha, pose) in fits.items():
+            e = _score(model, s, alpha, pose)
+            row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
+                         "facial_component_complete": e.facial_component_complete, "coverage": e.coverage}
+            if truth is not None:
+                row[name].update(_pose_errors(pose, truth))
+        rows.append(row)
+    return {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
+            "landmark_lambda": lam, "landmark_lambda_scores": lam_scores,
+            "cascade_stage_errors": report["cascade_stage_errors"], "samples": rows}
+
+
+def summarise(rows):
+    """Mean RMSE per method and region, and each method's ratio to the landmark-based fit."""
+    summary = {}
+    for m in METHODS:
+        summary[m] = {r: float(np.mean([row[m][r] for row in rows])) for r in REGIONS}
+        for key in ("yaw_deg", "pitch_deg", "roll_deg", "scale_rel"):
+            if key in rows[0][m]:
+                summary[m][key] = float(np.mean([row[m][key] for row in rows]))
+    for m in METHODS:
+        summary[m]["ratio_to_landmark"] = {r: summary[m][r] / summary["landmark"][r] for r in REGIONS}
+    return summary
+
+
+def report_markdown(summary, n_samples, n_folds):
+    lines = [f"# Cross-validation: {n_samples} samples, {n_folds} identity-disjoint folds", "",
+             "Mean depth RMSE (mm) against the scan, offset removed; ratio to the landmark-based fit.", "",
+             "| method | facial component | full face | ratio (component) | ratio (face) | yaw err (deg) | pitch err (deg) |",
+             "|---|---|---|---|---|---|---|"]
+    for m in METHODS:
+        s = summary[m]
+        lines.append(f"| {m} | {s['facial_component']:.3f} | {s['face']:.3f} | "
+                     f"{s['ratio_to_landmark']['facial_component']:.3f} | {s['ratio_to_landmark']['face']:.3f} | "
+                     f"{s.get('yaw_deg', float('nan')):.2f} | {s.get('pitch_deg', float('nan')):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def crossval(config, out, progress=True):
+    """Run the cross-validation of ``config`` into ``out`` (data, targets, folds, results).
+
+    Returns
+    -------
+    dict
+        The ``summary`` written to ``results.json``.
+    """
+    from registration.batch import register_dataset, read_manifest
+
+    from .synth import synthesize
+
+    out = Path(out)
+    settings = {"config": asdict(config)}
+    settings_path = out / "settings.json"
+    if settings_path.is_file():
+        if json.loads(settings_path.read_text()) != json.loads(json.dumps(settings)):
+            raise ValueError(f"{settings_path}: {out} holds a run with other settings; use a new --out directory")
+    else:
+        write_json(settings_path, settings)
+    synthesize(config, out / "data", n_jobs=config.evaluation.register_jobs, progress=progress)
+    summary = register_dataset(out / "data", out / "targets", config=config.registration,
+                               n_jobs=config.evaluation.register_jobs, progress=progress)
+    manifest = read_manifest(out / "data")
+    model = load_model_npz(out / "data" / "model.npz")
+    files, targets, idents = [], [], []
+    for entry in manifest["samples"]:
+        path = out / "targets" / "targets" / Path(entry["file"]).name
+        if path.is_file():
+            t = load_target(path)
+            files.append(out / "data" / entry["file"])
+            targets.append((t.alpha, t.pose))
+            idents.append(entry["identity"])
+    fold_of = identity_folds(idents, config.evaluation.folds, config.evaluation.seed)
+    rows = []
+    for fold in tqdm(range(config.evaluation.folds), desc="folds", disable=not progress):
+        path = out / "folds" / f"fold{fold:02d}.json"
+        if not path.is_file():
+            write_json(path, run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed))
+        rows.extend(json.loads(path.read_text())["samples"])
+    result = summarise(rows)
+    write_json(out / "results.json", {"summary": result, "samples": rows, "registration": summary,
+                                      "n_samples": len(rows), "folds": config.evaluation.folds})
+    write_text(out / "report.md", report_markdown(result, len(rows), config.evaluation.folds))
+    return result
