@@ -45,6 +45,52 @@ class DepthError:
     pixels: int
 
 
+class SampleScorer:
+    """Scores fits of one sample: the region masks are rendered once for all of them.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    sample : Sample
+    region_vertices : (n, 3) float, optional
+        The true surface whose region labels define the masks; default the sample's
+        ``vertices`` (synthetic ground truth). For a real scan, pass its registered template.
+    """
+
+    def __init__(self, model, sample, region_vertices=None):
+        truth = sample.vertices if region_vertices is None else region_vertices
+        if truth is None:
+            raise ValueError("depth_error: the sample has no true vertices; pass region_vertices (its registered template)")
+        self.model, self.sample = model, sample
+        self.shape = sample.points.shape[:2]
+        masks = region_masks(truth, model.triangles, model.regions, self.shape, sample.pixels_per_mm)
+        self.scan = sample.depth.astype(float)
+        self.face = masks["face"] & np.isfinite(self.scan)
+        if not self.face.any():
+            raise ValueError("depth_error: no valid scan pixel inside the face region")
+        self.component = masks["facial_component"] & np.isfinite(self.scan)
+        self.complete = None if sample.depth_complete is None else sample.depth_complete.astype(float)
+        if self.complete is not None:
+            self.face_c = masks["face"] & np.isfinite(self.complete)
+            self.comp_c = masks["facial_component"] & np.isfinite(self.complete)
+
+    def score(self, fitted_vertices):
+        """The :class:`DepthError` of fitted vertices ``(n, 3)`` (mm, the sample's camera frame)."""
+        fitted, covered = fitted_depth(fitted_vertices, self.model.triangles, self.shape, self.sample.pixels_per_mm)
+        offset = float(np.median((fitted - self.scan)[self.face]))
+        fitted = fitted - offset
+        if self.complete is not None:
+            face_complete = rmse(fitted, self.complete, self.face_c)
+            comp_complete = rmse(fitted, self.complete, self.comp_c)
+        else:
+            face_complete = comp_complete = float("nan")
+        return DepthError(
+            face=rmse(fitted, self.scan, self.face), facial_component=rmse(fitted, self.scan, self.component),
+            face_complete=face_complete, facial_component_complete=comp_complete,
+            coverage=float(covered[self.face].mean()), offset_mm=offset, pixels=int(self.face.sum()),
+        )
+
+
 def depth_error(model, fitted_vertices, sample, region_vertices=None):
     """Score a fit against a sample with the protocol above.
 
@@ -54,36 +100,10 @@ def depth_error(model, fitted_vertices, sample, region_vertices=None):
     fitted_vertices : (n, 3) float, mm, the sample's camera frame
     sample : Sample
     region_vertices : (n, 3) float, optional
-        The true surface whose region labels define the masks; default the sample's
-        ``vertices`` (synthetic ground truth). For a real scan, pass its registered template.
+        See :class:`SampleScorer`.
 
     Returns
     -------
     DepthError
     """
-    truth = sample.vertices if region_vertices is None else region_vertices
-    if truth is None:
-        raise ValueError("depth_error: the sample has no true vertices; pass region_vertices (its registered template)")
-    shape = sample.points.shape[:2]
-    masks = region_masks(truth, model.triangles, model.regions, shape, sample.pixels_per_mm)
-    scan = sample.depth.astype(float)
-    face = masks["face"] & np.isfinite(scan)
-    if not face.any():
-        raise ValueError("depth_error: no valid scan pixel inside the face region")
-    fitted, covered = fitted_depth(fitted_vertices, model.triangles, shape, sample.pixels_per_mm)
-    offset = float(np.median((fitted - scan)[face]))
-    fitted = fitted - offset
-    component = masks["facial_component"] & np.isfinite(scan)
-    complete = sample.depth_complete
-    if complete is not None:
-        complete = complete.astype(float)
-        face_c = masks["face"] & np.isfinite(complete)
-        comp_c = masks["facial_component"] & np.isfinite(complete)
-        face_complete, comp_complete = rmse(fitted, complete, face_c), rmse(fitted, complete, comp_c)
-    else:
-        face_complete = comp_complete = float("nan")
-    return DepthError(
-        face=rmse(fitted, scan, face), facial_component=rmse(fitted, scan, component),
-        face_complete=face_complete, facial_component_complete=comp_complete,
-        coverage=float(covered[face].mean()), offset_mm=offset, pixels=int(face.sum()),
-    )
+    return SampleScorer(model, sample, region_vertices).score(fitted_vertices)

@@ -21,7 +21,7 @@ from d3dmm.canonical import landmark_box
 from d3dmm.fileio import write_json, write_text
 from d3dmm.model_io import load_model_npz
 from d3dmm.pose import WeakPerspectivePose
-from d3dmm.protocol import depth_error
+from d3dmm.protocol import SampleScorer
 from d3dmm.sample import load_sample
 from d3dmm.targets import load_target
 
@@ -50,8 +50,8 @@ def identity_folds(identities, n_folds, seed):
     return np.array([fold_of[i] for i in identities])
 
 
-def _score(model, sample, alpha, pose):
-    return depth_error(model, pose.to_camera(model.instance(alpha), sample.pixels_per_mm), sample)
+def _score(model, scorer, alpha, pose):
+    return scorer.score(pose.to_camera(model.instance(alpha), scorer.sample.pixels_per_mm))
 
 
 def _pose_errors(pose, truth):
@@ -71,14 +71,13 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
     c = config.cascade
     # The baseline's lambda: the lowest face RMSE on some training samples, from the detector's landmarks.
     pick = rng.choice(len(train), min(config.evaluation.lambda_samples, len(train)), replace=False)
-    lam_scores = []
-    for lam in config.evaluation.landmark_lambdas:
-        errs = []
-        for i in pick:
-            s = train[i]
-            lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-            errs.append(_score(model, s, *landmark_linear_fit(model, lm, lam=lam)).face)
-        lam_scores.append(float(np.mean(errs)))
+    chosen = []
+    for i in pick:
+        s = train[i]
+        lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+        chosen.append((SampleScorer(model, s), lm))
+    lam_scores = [float(np.mean([_score(model, sc, *landmark_linear_fit(model, lm, lam=lam)).face for sc, lm in chosen]))
+                  for lam in config.evaluation.landmark_lambdas]
     lam = float(config.evaluation.landmark_lambdas[int(np.argmin(lam_scores))])
     del train
     rows = []
@@ -96,8 +95,9 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
         }
         truth = WeakPerspectivePose.from_vector(s.pose) if s.pose is not None else None
         row = {"sample": str(files[i]), "identity": s.identity, "fold": int(fold), "ours_seconds": seconds}
+        scorer = SampleScorer(model, s)
         for name, (alpha, pose) in fits.items():
-            e = _score(model, s, alpha, pose)
+            e = _score(model, scorer, alpha, pose)
             row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
                          "facial_component_complete": e.facial_component_complete, "coverage": e.coverage}
             if truth is not None:
