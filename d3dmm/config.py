@@ -155,7 +155,9 @@ class EvaluationConfig:
     folds: int = 10
     seed: int = 0
     landmark_lambdas: list = field(default_factory=lambda: [1.0, 4.0, 16.0, 64.0, 256.0])  # px^2, chosen per fold
-    lambda_samples: int = 40  # training samples that choose the baseline's lambda in each fold
+    eos_lambdas: list = field(default_factory=lambda: [1.0, 3.0, 10.0, 30.0, 100.0])  # eos's lambda_identity grid
+    lambda_samples: int = 40  # training samples that choose the baselines' lambdas in each fold
+    bootstrap: int = 1000  # resamples of the test identities for the ratios' confidence intervals
     register_jobs: int = 2
 
     def validate(self, where):
@@ -164,6 +166,9 @@ class EvaluationConfig:
         if not self.landmark_lambdas or any(v <= 0 for v in self.landmark_lambdas):
             raise ValueError(f"{where} landmark_lambdas: expected positive values, got {self.landmark_lambdas}")
         _positive(where, "lambda_samples", self.lambda_samples)
+        _positive(where, "bootstrap", self.bootstrap)
+        if not self.eos_lambdas or any(v <= 0 for v in self.eos_lambdas):
+            raise ValueError(f"{where} eos_lambdas: expected positive values, got {self.eos_lambdas}")
         _positive(where, "register_jobs", self.register_jobs)
 
 

@@ -55,6 +55,9 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     assert summary["targets"]["face"] < 0.5 * summary["landmark"]["face"]
     assert summary["landmark"]["ratio_to_landmark"]["face"] == pytest.approx(1.0)
     assert "| ours |" in (out / "report.md").read_text()
+    lo, hi = summary["ours"]["ratio_to_landmark_ci95"]["face"]
+    assert lo <= summary["ours"]["ratio_to_landmark"]["face"] <= hi
+    assert ("eos" in summary) == ("eos" in results["samples"][0])
     # Resume: a lost fold is recomputed, the others are kept.
     kept = out / "folds" / "fold00.json"
     stamp = kept.stat().st_mtime_ns

@@ -29,7 +29,7 @@ from .baselines import landmark_linear_fit, mean_shape_fit
 from .detector import disturb_box
 from .train import TrainingImage, train_fitter
 
-METHODS = ("ours", "landmark", "mean_shape", "targets")
+METHODS = ("ours", "landmark", "eos", "mean_shape", "targets")
 REGIONS = ("face", "facial_component")
 
 
@@ -79,6 +79,12 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
     lam_scores = [float(np.mean([_score(model, sc, *landmark_linear_fit(model, lm, lam=lam)).face for sc, lm in chosen]))
                   for lam in config.evaluation.landmark_lambdas]
     lam = float(config.evaluation.landmark_lambdas[int(np.argmin(lam_scores))])
+    eos, eos_lam, eos_scores = _eos(model, fitter.cascade.n_shape), None, None
+    if eos is not None:
+        size = train[0].image.shape[:2]
+        eos_scores = [float(np.mean([_score(model, sc, *eos.fit(lm, size, lambda_identity=v)).face for sc, lm in chosen]))
+                      for v in config.evaluation.eos_lambdas]
+        eos_lam = float(config.evaluation.eos_lambdas[int(np.argmin(eos_scores))])
     del train
     rows = []
     for i in test_idx:
@@ -93,6 +99,8 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
             "mean_shape": mean_shape_fit(model, lm),
             "targets": targets[i],
         }
+        if eos is not None:
+            fits["eos"] = eos.fit(lm, s.image.shape[:2], lambda_identity=eos_lam)
         truth = WeakPerspectivePose.from_vector(s.pose) if s.pose is not None else None
         row = {"sample": str(files[i]), "identity": s.identity, "fold": int(fold), "ours_seconds": seconds}
         scorer = SampleScorer(model, s)
@@ -105,31 +113,67 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
         rows.append(row)
     return {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
             "landmark_lambda": lam, "landmark_lambda_scores": lam_scores,
+            "eos_lambda": eos_lam, "eos_lambda_scores": eos_scores,
             "cascade_stage_errors": report["cascade_stage_errors"], "samples": rows}
 
 
-def summarise(rows):
-    """Mean RMSE per method and region, and each method's ratio to the landmark-based fit."""
+def _eos(model, n_components):
+    """The eos baseline, or None when eos-py is not installed (the ``evaluation`` extra)."""
+    try:
+        from .eos_baseline import EosFitter
+    except ImportError:
+        return None
+    try:
+        return EosFitter(model, n_components)
+    except ImportError:
+        return None
+
+
+def bootstrap_ratio(rows, method, region, n, seed):
+    """95% interval of ``mean(method) / mean(landmark)`` over resampled test identities."""
+    idents = np.array([r["identity"] for r in rows])
+    unique = np.unique(idents)
+    a = np.array([r[method][region] for r in rows])
+    b = np.array([r["landmark"][region] for r in rows])
+    groups = [np.flatnonzero(idents == u) for u in unique]
+    rng = np.random.default_rng(seed)
+    ratios = []
+    for _ in range(n):
+        pick = np.concatenate([groups[k] for k in rng.integers(len(groups), size=len(groups))])
+        ratios.append(a[pick].mean() / b[pick].mean())
+    return [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))]
+
+
+def summarise(rows, bootstrap=1000, seed=0):
+    """Mean RMSE per method and region, and each method's ratio to the landmark-based fit
+    with a bootstrap interval over test identities."""
     summary = {}
-    for m in METHODS:
+    methods = [m for m in METHODS if m in rows[0]]
+    for m in methods:
         summary[m] = {r: float(np.mean([row[m][r] for row in rows])) for r in REGIONS}
         for key in ("yaw_deg", "pitch_deg", "roll_deg", "scale_rel"):
             if key in rows[0][m]:
                 summary[m][key] = float(np.mean([row[m][key] for row in rows]))
-    for m in METHODS:
+    for m in methods:
         summary[m]["ratio_to_landmark"] = {r: summary[m][r] / summary["landmark"][r] for r in REGIONS}
+        summary[m]["ratio_to_landmark_ci95"] = {r: bootstrap_ratio(rows, m, r, bootstrap, seed) for r in REGIONS}
     return summary
 
 
 def report_markdown(summary, n_samples, n_folds):
     lines = [f"# Cross-validation: {n_samples} samples, {n_folds} identity-disjoint folds", "",
              "Mean depth RMSE (mm) against the scan, offset removed; ratio to the landmark-based fit.", "",
-             "| method | facial component | full face | ratio (component) | ratio (face) | yaw err (deg) | pitch err (deg) |",
+             "| method | facial component | full face | ratio (component) [95% CI] | ratio (face) [95% CI] "
+             "| yaw err (deg) | pitch err (deg) |",
              "|---|---|---|---|---|---|---|"]
     for m in METHODS:
+        if m not in summary:
+            continue
         s = summary[m]
+        ratio, ci = s["ratio_to_landmark"], s["ratio_to_landmark_ci95"]
         lines.append(f"| {m} | {s['facial_component']:.3f} | {s['face']:.3f} | "
-                     f"{s['ratio_to_landmark']['facial_component']:.3f} | {s['ratio_to_landmark']['face']:.3f} | "
+                     f"{ratio['facial_component']:.3f} [{ci['facial_component'][0]:.2f}, {ci['facial_component'][1]:.2f}] | "
+                     f"{ratio['face']:.3f} [{ci['face'][0]:.2f}, {ci['face'][1]:.2f}] | "
                      f"{s.get('yaw_deg', float('nan')):.2f} | {s.get('pitch_deg', float('nan')):.2f} |")
     return "\n".join(lines) + "\n"
 
@@ -174,7 +218,7 @@ def crossval(config, out, progress=True):
         if not path.is_file():
             write_json(path, run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed))
         rows.extend(json.loads(path.read_text())["samples"])
-    result = summarise(rows)
+    result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed)
     write_json(out / "results.json", {"summary": result, "samples": rows, "registration": summary,
                                       "n_samples": len(rows), "folds": config.evaluation.folds})
     write_text(out / "report.md", report_markdown(result, len(rows), config.evaluation.folds))
