@@ -194,11 +194,22 @@ def _cmd_crossval(args):
     from .config import load_config
 
     config = load_config(args.config)
-    from training.crossval import crossval, report_markdown
+    from training.crossval import crossval
 
-    summary = crossval(config, args.out)
-    n = json.loads((Path(args.out) / "results.json").read_text())["n_samples"]
-    print(report_markdown(summary, n, config.evaluation.folds))
+    crossval(config, args.out)
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
+def _cmd_evaluate(args):
+    from .config import load_config
+    from .fitter import Fitter
+
+    config = load_config(args.config)
+    from training.crossval import evaluate
+
+    evaluate(Fitter.load(args.fitter), args.data, args.out, config, targets_dir=args.targets)
+    print((Path(args.out) / "report.md").read_text())
     return 0
 
 
@@ -257,6 +268,15 @@ def build_parser():
     _add_config(p)
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_crossval)
+
+    p = sub.add_parser("evaluate", help="score one trained fitter on a data set with the protocol",
+                       description="Depth RMSE per method and region against the scans; results.json and report.md.")
+    _add_config(p)
+    p.add_argument("--fitter", required=True, metavar="FITTER.npz")
+    p.add_argument("--data", required=True, metavar="DIR")
+    p.add_argument("--targets", metavar="DIR", help="registration output, to score the targets too")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("model", help="describe or export a morphable model",
                        description="Build or load a model, print its summary, optionally save it as .npz.")

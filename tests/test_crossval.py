@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from d3dmm.config import load_config
-from training.crossval import crossval, identity_folds
+from d3dmm.model_io import load_model_npz
+from training.crossval import crossval, evaluate, identity_folds
+from training.train import load_training_set, train_fitter
 
 CONFIG = """
 [model]
@@ -67,3 +69,11 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     config.evaluation.folds = 4
     with pytest.raises(ValueError, match="other settings"):
         crossval(config, out, progress=False)
+    # One trained fitter scored with the same protocol, the targets beside it.
+    samples, targets = load_training_set(out / "data", out / "targets", progress=False)
+    model = load_model_npz(out / "data" / "model.npz")
+    fitter, _ = train_fitter(model, samples, targets, config.cascade, progress=False)
+    result = evaluate(fitter, out / "data", tmp_path / "eval", config, targets_dir=out / "targets")
+    scored = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert scored["n_samples"] == 18 and result["targets"]["face"] < result["landmark"]["face"]
+    assert (tmp_path / "eval" / "report.md").read_text().startswith("# Evaluation of one fitter: 18 samples")

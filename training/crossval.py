@@ -90,26 +90,8 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
     for i in test_idx:
         s = load_sample(files[i])
         lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-        t0 = time.perf_counter()
-        ours = fitter.fit(s.image, landmarks=lm)
-        seconds = time.perf_counter() - t0
-        fits = {
-            "ours": (ours.alpha, ours.pose),
-            "landmark": landmark_linear_fit(model, lm, lam=lam),
-            "mean_shape": mean_shape_fit(model, lm),
-            "targets": targets[i],
-        }
-        if eos is not None:
-            fits["eos"] = eos.fit(lm, s.image.shape[:2], lambda_identity=eos_lam)
-        truth = WeakPerspectivePose.from_vector(s.pose) if s.pose is not None else None
-        row = {"sample": str(files[i]), "identity": s.identity, "fold": int(fold), "ours_seconds": seconds}
-        scorer = SampleScorer(model, s)
-        for name, (alpha, pose) in fits.items():
-            e = _score(model, scorer, alpha, pose)
-            row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
-                         "facial_component_complete": e.facial_component_complete, "coverage": e.coverage}
-            if truth is not None:
-                row[name].update(_pose_errors(pose, truth))
+        row = score_sample(model, fitter, s, lm, lam, eos, eos_lam, targets[i])
+        row.update(sample=str(files[i]), fold=int(fold))
         rows.append(row)
     return {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
             "landmark_lambda": lam, "landmark_lambda_scores": lam_scores,
@@ -144,6 +126,86 @@ def bootstrap_ratio(rows, method, region, n, seed):
     return [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))]
 
 
+def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, target=None):
+    """Every method's fit of one sample from the same initial landmarks, scored by the protocol.
+
+    Returns
+    -------
+    dict
+        Per method: RMSE per region (against the scan and the complete depth), coverage,
+        and pose errors when the sample has a true pose.
+    """
+    t0 = time.perf_counter()
+    ours = fitter.fit(sample.image, landmarks=landmarks)
+    seconds = time.perf_counter() - t0
+    fits = {"ours": (ours.alpha, ours.pose), "landmark": landmark_linear_fit(model, landmarks, lam=lam),
+            "mean_shape": mean_shape_fit(model, landmarks)}
+    if target is not None:
+        fits["targets"] = target
+    if eos is not None:
+        fits["eos"] = eos.fit(landmarks, sample.image.shape[:2], lambda_identity=eos_lam)
+    truth = WeakPerspectivePose.from_vector(sample.pose) if sample.pose is not None else None
+    row = {"identity": sample.identity, "ours_seconds": seconds}
+    scorer = SampleScorer(model, sample)
+    for name, (alpha, pose) in fits.items():
+        e = _score(model, scorer, alpha, pose)
+        row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
+                     "facial_component_complete": e.facial_component_complete, "coverage": e.coverage}
+        if truth is not None:
+            row[name].update(_pose_errors(pose, truth))
+    return row
+
+
+def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
+    """Score one trained fitter on a data set with the same protocol (``d3dmm evaluate``).
+
+    The landmark fit uses the lambda the fitter's training chose, when it recorded one,
+    else the middle of ``config.evaluation.landmark_lambdas``; eos likewise.
+
+    Returns
+    -------
+    dict
+        The summary written to ``OUT/results.json``.
+    """
+    from registration.batch import read_manifest
+
+    out = Path(out)
+    manifest = read_manifest(data_dir)
+    model = fitter.model
+    grid, eos_grid = config.evaluation.landmark_lambdas, config.evaluation.eos_lambdas
+    lam = fitter.meta.get("landmark_lambda", grid[len(grid) // 2])
+    eos = _eos(model, fitter.cascade.n_shape)
+    eos_lam = fitter.meta.get("eos_lambda", eos_grid[len(eos_grid) // 2])
+    rng = np.random.default_rng(config.evaluation.seed)
+    c = config.cascade
+    rows, failures = [], []
+    for entry in tqdm(manifest["samples"], desc="evaluate", unit="sample", disable=not progress):
+        path = Path(data_dir) / entry["file"]
+        try:
+            s = load_sample(path)
+            target = None
+            if targets_dir is not None:
+                tpath = Path(targets_dir) / "targets" / path.name
+                if tpath.is_file():
+                    t = load_target(tpath)
+                    target = (t.alpha, t.pose)
+            lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+            row = score_sample(model, fitter, s, lm, lam, eos, eos_lam, target)
+            row["sample"] = str(path)
+            rows.append(row)
+        except ValueError as exc:
+            failures.append({"sample": str(path), "error": str(exc)})
+    if not rows:
+        raise ValueError(f"{data_dir}: no sample could be scored ({failures[:3]})")
+    if targets_dir is not None and any("targets" not in r for r in rows):
+        rows = [r for r in rows if "targets" in r]
+    result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed)
+    write_json(out / "results.json", {"summary": result, "samples": rows, "failures": failures,
+                                      "n_samples": len(rows), "landmark_lambda": lam, "eos_lambda": eos_lam})
+    write_text(out / "report.md", report_markdown(result, f"Evaluation of one fitter: {len(rows)} samples"))
+    return result
+
+
 def summarise(rows, bootstrap=1000, seed=0):
     """Mean RMSE per method and region, and each method's ratio to the landmark-based fit
     with a bootstrap interval over test identities."""
@@ -160,8 +222,9 @@ def summarise(rows, bootstrap=1000, seed=0):
     return summary
 
 
-def report_markdown(summary, n_samples, n_folds):
-    lines = [f"# Cross-validation: {n_samples} samples, {n_folds} identity-disjoint folds", "",
+def report_markdown(summary, title):
+    """A table like the paper's Table II, as Markdown."""
+    lines = [f"# {title}", "",
              "Mean depth RMSE (mm) against the scan, offset removed; ratio to the landmark-based fit.", "",
              "| method | facial component | full face | ratio (component) [95% CI] | ratio (face) [95% CI] "
              "| yaw err (deg) | pitch err (deg) |",
@@ -221,5 +284,6 @@ def crossval(config, out, progress=True):
     result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed)
     write_json(out / "results.json", {"summary": result, "samples": rows, "registration": summary,
                                       "n_samples": len(rows), "folds": config.evaluation.folds})
-    write_text(out / "report.md", report_markdown(result, len(rows), config.evaluation.folds))
+    write_text(out / "report.md", report_markdown(
+        result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds"))
     return result
