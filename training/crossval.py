@@ -64,16 +64,19 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
     """Train on the other folds, test on this one; returns a JSON-serialisable record."""
     train_idx = np.flatnonzero(fold_of != fold)
     test_idx = np.flatnonzero(fold_of == fold)
-    train = [load_sample(files[i]) for i in train_idx]
-    images = [TrainingImage(s.image, s.landmarks, s.identity) for s in train]
+    images = []
+    for i in train_idx:
+        s = load_sample(files[i])  # keep the image, not the 7 MB of depth, for thousands of samples
+        images.append(TrainingImage(s.image, s.landmarks, s.identity))
+    del s
     fitter, report = train_fitter(model, images, [targets[i] for i in train_idx], config.cascade, progress=False)
     rng = np.random.default_rng([seed, fold])
     c = config.cascade
     # The baseline's lambda: the lowest face RMSE on some training samples, from the detector's landmarks.
-    pick = rng.choice(len(train), min(config.evaluation.lambda_samples, len(train)), replace=False)
+    pick = rng.choice(len(images), min(config.evaluation.lambda_samples, len(images)), replace=False)
     chosen = []
     for i in pick:
-        s = train[i]
+        s = load_sample(files[train_idx[i]])
         lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
         chosen.append((SampleScorer(model, s), lm))
     lam_scores = [float(np.mean([_score(model, sc, *landmark_linear_fit(model, lm, lam=lam)).face for sc, lm in chosen]))
@@ -81,11 +84,11 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
     lam = float(config.evaluation.landmark_lambdas[int(np.argmin(lam_scores))])
     eos, eos_lam, eos_scores = _eos(model, fitter.cascade.n_shape), None, None
     if eos is not None:
-        size = train[0].image.shape[:2]
+        size = images[0].image.shape[:2]
         eos_scores = [float(np.mean([_score(model, sc, *eos.fit(lm, size, lambda_identity=v)).face for sc, lm in chosen]))
                       for v in config.evaluation.eos_lambdas]
         eos_lam = float(config.evaluation.eos_lambdas[int(np.argmin(eos_scores))])
-    del train
+    del images
     rows = []
     for i in test_idx:
         s = load_sample(files[i])
