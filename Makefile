@@ -22,6 +22,12 @@ $(TEST_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e '.[test]'
 	touch $@
 
+BENCH_STAMP := $(VENV)/.installed-bench
+
+$(BENCH_STAMP): $(TEST_STAMP)
+	$(PY) -m pip install -q -e '.[test,evaluation]'
+	touch $@
+
 setup: $(STAMP)
 
 D3DMM := $(VENV)/bin/d3dmm
@@ -38,7 +44,8 @@ demo: $(STAMP)
 test: $(TEST_STAMP)
 	$(PY) -m pytest
 
-bench: $(TEST_STAMP)
+# The benchmarks' quick modes; the evaluation extra brings eos-py, timed beside our fitter.
+bench: $(BENCH_STAMP)
 	$(PY) benchmarks/bench_synth.py --quick
 	$(PY) benchmarks/bench_registration.py --quick
 	$(PY) benchmarks/bench_fit.py --quick
