@@ -4,7 +4,6 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
-SRC := pyproject.toml $(wildcard d3dmm/*.py registration/*.py training/*.py)
 
 .PHONY: demo test bench setup clean
 
