@@ -91,20 +91,23 @@ class RegistrationConfig:
     prior: bool = True  # fill rejected/missing correspondences from a fitted 3DMM (false: plain NICP)
     prior_components: int = 80  # shape components of the in-loop 3DMM fits
     landmark_lambda_mm2: float = 9.0  # prior weight of the landmark-only fit (landmark noise variance)
+    prior_fit_iterations: int = 1  # Gauss-Newton steps of the in-loop 3DMM fit per NICP step
     fit_lambda_mm2: float = 1.0  # prior weight of the fits to correspondences
-    initial_fits: int = 2  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
+    initial_fits: int = 1  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
     stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.5])  # NICP stiffness per level
     landmark_weight: list = field(default_factory=lambda: [1.5, 0.5, 0.0])  # landmark weight per level
     iterations_per_level: int = 2
     refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
     cg_tolerance: float = 1e-3  # relative residual at which a step's conjugate gradients stop
     fill_weight: float = 1.0  # weight of a model-filled target relative to an observed one
-    fill_along_normal: bool = True  # a filled vertex moves to the fitted surface along its normal only
+    fill_along_normal: bool = False  # a filled vertex moves to the fitted surface along its normal only (else to its fitted place)
     max_distance_mm: float = 10.0  # reject matches farther than this
     max_normal_angle_deg: float = 45.0  # reject matches whose normals differ more
     border_px: int = 2  # scan pixels this close to a hole or the outline are border
     point_to_plane: bool = True  # pull vertices onto the scan's tangent plane (no sliding along it)
-    fit_point_to_plane: bool = True  # the same for the 3DMM fits to the matches
+    fit_point_to_plane: bool = True  # 3DMM fits to the scan count residuals along its normal
+    fit_tangent_weight: float = 0.1  # ... and along the surface times this weight
+    fit_landmark_weight: float = 10.0  # weight of each lifted landmark in those fits (per scan match: 1)
     target_components: int = 0  # components of the equation-16 target fit (0: all)
     target_lambda_mm2: float = 0.1  # prior weight of the target fit
 
@@ -112,11 +115,11 @@ class RegistrationConfig:
         if len(self.stiffness) == 0 or len(self.stiffness) != len(self.landmark_weight):
             raise ValueError(f"{where} stiffness and landmark_weight: expected lists of the same non-zero length, "
                              f"got {len(self.stiffness)} and {len(self.landmark_weight)}")
-        for key in ("prior_components", "iterations_per_level", "max_distance_mm", "max_normal_angle_deg",
+        for key in ("prior_components", "iterations_per_level", "prior_fit_iterations", "max_distance_mm", "max_normal_angle_deg",
                     "cg_tolerance"):
             _positive(where, key, getattr(self, key))
         for key in ("landmark_lambda_mm2", "fit_lambda_mm2", "fill_weight", "target_lambda_mm2", "border_px",
-                    "initial_fits", "target_components"):
+                    "initial_fits", "target_components", "fit_tangent_weight", "fit_landmark_weight"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
         if any(a <= 0 for a in self.stiffness):

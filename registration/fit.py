@@ -65,18 +65,24 @@ def similarity(source, target, weights=None, allow_scale=True):
     return scale, rotation, mu_t - scale * rotation @ mu_s
 
 
-def _gram(model, ids, basis, w3, k, uniform):
-    """``B_ids^T W B_ids``. The whole basis is orthonormal (its Gram matrix is I), so with
-    uniform weights and most vertices present, I minus the absent vertices' part is cheaper."""
+def _gram(model, ids, basis, w, k):
+    """``B_ids^T W B_ids``. The whole basis is orthonormal (its Gram matrix is I), so when
+    most vertices are present once with unit weight, I minus the absent vertices' part
+    (plus the other entries' own part) is cheaper than the product."""
     n = model.n_vertices
+    unit = w == 1.0
+    unit_ids = ids[unit]
     present = np.zeros(n, dtype=bool)
-    present[ids] = True
-    if uniform and len(ids) > n // 2 and present.sum() == len(ids):
-        absent = np.flatnonzero(~present)
-        rows = (3 * absent[:, None] + np.arange(3)).reshape(-1)
-        rest = model.basis[rows, :k]
-        return np.eye(k) - rest.T @ rest
-    return basis.T @ (basis * w3[:, None])
+    present[unit_ids] = True
+    if len(unit_ids) <= n // 2 or present.sum() != len(unit_ids):
+        return basis.T @ (basis * np.repeat(w, 3)[:, None])
+    absent = np.flatnonzero(~present)
+    rest = model.basis[(3 * absent[:, None] + np.arange(3)).reshape(-1), :k]
+    gram = np.eye(k) - rest.T @ rest
+    if not unit.all():
+        other = basis.reshape(-1, 3, k)[~unit].reshape(-1, k)
+        gram += other.T @ (other * np.repeat(w[~unit], 3)[:, None])
+    return gram
 
 
 def _skew_columns(x):
@@ -89,7 +95,7 @@ def _skew_columns(x):
 
 
 def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, iterations=5, init=None,
-              allow_scale=True):
+              allow_scale=True, normals=None, tangent_weight=0.1):
     """Fit shape and similarity pose to target points of some vertices.
 
     Gauss-Newton on shape and pose together, with residuals taken in the model frame
@@ -113,6 +119,13 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
     init : ModelFit, optional
         Start (default: the mean shape placed by a similarity).
     allow_scale : bool
+    normals : (m, 3) float, optional
+        Unit surface normals at the targets (camera frame). Given, the residual counts
+        in full along the normal and times ``tangent_weight`` along the surface
+        (point-to-plane): the model may slide along the scan to where its shape fits,
+        instead of copying the matches' tangential placement.
+    tangent_weight : float
+        Weight of the along-surface residual relative to the normal one (with ``normals``).
 
     Returns
     -------
@@ -128,7 +141,12 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
     basis = model.basis[rows, :k]
     mean = model.mean[ids]
     w3 = np.repeat(w, 3)
-    gram = _gram(model, ids, basis, w3, k, uniform=weights is None)
+    gram = _gram(model, ids, basis, w, k)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=float)
+        if normals.shape != targets.shape:
+            raise ValueError(f"fit_model normals: expected shape {targets.shape}, got {normals.shape}")
+        gram = tangent_weight * gram
     prior = lam / model.variances[:k]
     alpha = np.zeros(k)
     if init is not None:
@@ -144,14 +162,30 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
         if allow_scale:
             pose_j = np.concatenate([pose_j, x[:, :, None]], axis=2)
         pose_j = pose_j.reshape(-1, n_pose)
-        wp = pose_j * w3[:, None]
         h = np.zeros((k + n_pose, k + n_pose))
-        # The data term is in model mm; dividing the prior by s^2 keeps lam in camera mm^2.
-        h[:k, :k] = gram + np.diag(prior / s**2)
-        h[:k, k:] = basis.T @ wp
+        if normals is None:
+            wp = pose_j * w3[:, None]
+            h[:k, :k] = gram
+            h[:k, k:] = basis.T @ wp
+            h[k:, k:] = pose_j.T @ wp
+            g = np.concatenate([basis.T @ (w3 * r), wp.T @ r])
+        else:
+            # Metric per point: w (n n^T + eps I); its normal part as one extra row per point.
+            n_local = normals @ rot
+            nb = np.einsum("mc,mck->mk", n_local, basis.reshape(-1, 3, k))
+            npj = np.einsum("mc,mcp->mp", n_local, pose_j.reshape(-1, 3, n_pose))
+            rn = np.sum(n_local * r.reshape(-1, 3), axis=1)
+            eps = tangent_weight
+            wp = pose_j * w3[:, None]
+            h[:k, :k] = gram + nb.T @ (nb * w[:, None])
+            h[:k, k:] = eps * (basis.T @ wp) + nb.T @ (npj * w[:, None])
+            h[k:, k:] = eps * (pose_j.T @ wp) + npj.T @ (npj * w[:, None])
+            g = np.concatenate([eps * (basis.T @ (w3 * r)) + nb.T @ (w * rn),
+                                eps * (wp.T @ r) + npj.T @ (w * rn)])
         h[k:, :k] = h[:k, k:].T
-        h[k:, k:] = pose_j.T @ wp
-        g = np.concatenate([basis.T @ (w3 * r) - prior / s**2 * alpha, wp.T @ r])
+        # The data term is in model mm; dividing the prior by s^2 keeps lam in camera mm^2.
+        h[:k, :k] += np.diag(prior / s**2)
+        g[:k] -= prior / s**2 * alpha
         step = np.linalg.solve(h, g)
         alpha = alpha + step[:k]
         omega, tau = step[k : k + 3], step[k + 3 : k + 6]

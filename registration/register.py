@@ -132,19 +132,36 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
     check_scan_units(points, model)
     lm_ids, lm_targets = usable_landmarks(model, points, landmarks)
     scan = Scan(points, border_px=c.border_px)
-    matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True,
-                        point_to_plane=c.point_to_plane)
-    fit_matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True,
-                            point_to_plane=c.fit_point_to_plane)
+    # One closest-point query per step serves both: the 3DMM fits take the raw closest
+    # points (with fit_point_to_plane, counting the residual along the scan normal, so the
+    # model may slide to where its shape fits); NICP takes their feet on the tangent plane.
+    matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True, point_to_plane=False)
     k = min(c.prior_components, model.n_components)
+    all_ids = np.arange(model.n_vertices)
+
+    def fit_to_scan(targets, accepted, scan_normals, init, iterations):
+        if accepted.sum() < 3:
+            return init
+        ids, points_, weights = all_ids[accepted], targets[accepted], np.ones(int(accepted.sum()))
+        plane = scan_normals[accepted] if c.fit_point_to_plane else None
+        if c.fit_landmark_weight > 0:
+            # The landmarks anchor the placement along the surface, which the scan cannot.
+            ids, points_ = np.concatenate([ids, lm_ids]), np.concatenate([points_, lm_targets])
+            lw = c.fit_landmark_weight**2
+            if plane is not None:
+                # Zero normal: only the isotropic part counts, so scale it back to full weight.
+                plane = np.concatenate([plane, np.zeros((len(lm_ids), 3))])
+                lw /= c.fit_tangent_weight
+            weights = np.concatenate([weights, np.full(len(lm_ids), lw)])
+        return fit_model(model, ids, points_, weights=weights, lam=c.fit_lambda_mm2, n_components=k,
+                         init=init, iterations=iterations, normals=plane, tangent_weight=c.fit_tangent_weight)
 
     fit = fit_model(model, lm_ids, lm_targets, lam=c.landmark_lambda_mm2, n_components=k)
-    all_ids = np.arange(model.n_vertices)
     for _ in range(c.initial_fits):
         current = fit.vertices(model)
-        targets, accepted, _ = scan.match(current, vertex_normals(current, model.triangles), fit_matching)
-        if accepted.sum() >= 3:
-            fit = fit_model(model, all_ids[accepted], targets[accepted], lam=c.fit_lambda_mm2, n_components=k, init=fit)
+        raw, accepted, _, scan_normals = scan.match_with_normals(current, vertex_normals(current, model.triangles),
+                                                                 matching)
+        fit = fit_to_scan(raw, accepted, scan_normals, fit, 5)
     start = fit.vertices(model)
 
     system = NICPSystem(start, model.triangles)
@@ -157,15 +174,13 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
     for level, (alpha, beta) in enumerate(zip(c.stiffness, c.landmark_weight)):
         for it in range(c.iterations_per_level):
             normals = vertex_normals(vertices, model.triangles)
-            targets, accepted, distance = scan.match(vertices, normals, matching)
+            raw, accepted, distance, scan_normals = scan.match_with_normals(vertices, normals, matching)
+            targets = raw
+            if c.point_to_plane:
+                targets = vertices + np.sum((raw - vertices) * scan_normals, axis=1)[:, None] * scan_normals
             w2 = accepted.astype(float)
             if c.prior:
-                fit_targets = targets
-                if c.fit_point_to_plane != c.point_to_plane:
-                    fit_targets, _, _ = scan.match(vertices, normals, fit_matching)
-                if accepted.sum() >= 3:
-                    fit = fit_model(model, all_ids[accepted], fit_targets[accepted], lam=c.fit_lambda_mm2,
-                                    n_components=k, init=fit, iterations=2)
+                fit = fit_to_scan(raw, accepted, scan_normals, fit, c.prior_fit_iterations)
                 filled = fit.vertices(model)
                 if c.fill_along_normal:
                     # Pull toward the fitted surface along its normal only: the model supplies

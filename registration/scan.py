@@ -75,6 +75,11 @@ class Scan:
         accepted : (n,) bool
         distance : (n,) float, mm
         """
+        targets, accepted, distance, _ = self.match_with_normals(vertices, normals, matching)
+        return targets, accepted, distance
+
+    def match_with_normals(self, vertices, normals, matching=Matching()):
+        """:meth:`match`, and the scan normals ``(n, 3)`` at the matches."""
         distance, index = self.tree.query(vertices, distance_upper_bound=matching.max_distance_mm)
         found = np.isfinite(distance)
         index = np.where(found, index, 0)
@@ -87,7 +92,7 @@ class Scan:
         accepted = found & (cos >= np.cos(np.deg2rad(matching.max_normal_angle_deg)))
         if matching.reject_border:
             accepted &= ~self.border[index]
-        return targets, accepted, np.where(found, distance, np.inf)
+        return targets, accepted, np.where(found, distance, np.inf), scan_normals
 
 
 def _grid_normals(points):

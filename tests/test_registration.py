@@ -3,10 +3,11 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from d3dmm.config import Config, RegistrationConfig
 from d3dmm.pose import WeakPerspectivePose
-from d3dmm.render import MeshRenderer
+from d3dmm.render import MeshRenderer, vertex_normals
 from d3dmm.sample import load_sample
 from d3dmm.targets import load_target
 from registration.batch import register_dataset
@@ -14,6 +15,7 @@ from registration.fit import fit_model
 from registration.lift import lift_landmarks
 from registration.nicp import NICPSystem
 from registration.register import register
+from training.faces import IdentitySource
 from training.synth import synthesize
 
 
@@ -63,6 +65,54 @@ def test_model_fit_recovers_shape_and_similarity(small_model):
     np.testing.assert_allclose(fit.pose(1.0).full_vector, pose.full_vector, atol=1e-5)
 
 
+def test_point_to_plane_fit_ignores_sliding_along_the_surface(small_model):
+    # Targets slid 0.5 mm along the true tangent planes, all one way (as matches slide
+    # with a misplaced start): point-to-point follows them,
+    # point-to-plane (with a small tangential weight) finds the true shape and pose.
+    m = small_model
+    rng = np.random.default_rng(5)
+    pose = WeakPerspectivePose.from_euler(1.0, 15, -5, 3, 20, 10, 700)
+    truth = pose.to_camera(m.instance(m.sample_alpha(rng)), 1.0)
+    normals = vertex_normals(truth, m.triangles)
+    slide = np.tile([1.0, 0.5, 0.0], (len(truth), 1))
+    slide -= np.sum(slide * normals, axis=1)[:, None] * normals
+    slide *= 0.5 / np.linalg.norm(slide, axis=1, keepdims=True)
+    ids = np.arange(m.n_vertices)
+    point = fit_model(m, ids, truth + slide, lam=1e-3, iterations=8)
+    plane = fit_model(m, ids, truth + slide, lam=1e-3, iterations=8, normals=normals, tangent_weight=1e-4)
+    err_point = np.linalg.norm(point.vertices(m) - truth, axis=1).mean()
+    err_plane = np.linalg.norm(plane.vertices(m) - truth, axis=1).mean()
+    assert err_plane < 0.02
+    assert err_point > 0.4
+
+
+def test_prior_fills_a_cut_out_region_better_than_stiffness(default_model):
+    # Out-of-span faces (procedural, with detail relief), a disc of the cheek cut out of the
+    # scan; the same landmark-only start. In-loop fits use all components here: a cheek
+    # is smooth, so stiffness alone is a strong rival there.
+    m = default_model
+    ppm = 4.0
+    ratios = []
+    for seed in (77, 78):
+        face = IdentitySource(m, seed=seed, detail_mm=0.3).identity(0).vertices
+        pose = WeakPerspectivePose.from_euler(ppm, 10, -5, 3, tx=400, ty=450, depth_offset=800)
+        truth = pose.to_camera(face, ppm)
+        points, lm = _scan_of(m, truth, ppm, (900, 800))
+        centre = 0.5 * (truth[m.landmark_ids[3], :2] + truth[m.landmark_ids[31], :2])
+        yy, xx = np.mgrid[: points.shape[0], : points.shape[1]]
+        points[np.hypot((xx + 0.5) / ppm - centre[0], (yy + 0.5) / ppm - centre[1]) < 18] = np.nan
+        valid = points[np.isfinite(points[..., 2])]
+        holes = cKDTree(valid).query(truth)[0] > 1.5
+        assert holes.sum() > 200
+        errors = {}
+        for prior in (True, False):
+            config = RegistrationConfig(initial_fits=0, prior=prior, prior_components=m.n_components)
+            r = register(m, points, lm, ppm, config)
+            errors[prior] = np.linalg.norm(r.vertices - truth, axis=1)[holes].mean()
+        ratios.append(errors[True] / errors[False])
+    assert np.mean(ratios) <= 0.8
+
+
 def _scan_of(model, vertices_camera, ppm, size):
     r = MeshRenderer(vertices_camera, model.triangles).render(size[0], size[1], ppm, shade=False)
     lm = vertices_camera[model.landmark_ids, :2] * ppm
@@ -78,7 +128,7 @@ def test_rigidly_moved_template_registers_exactly(small_model):
     pose = WeakPerspectivePose.from_euler(ppm, 12, -6, 4, tx=560, ty=600, depth_offset=800)
     truth = pose.to_camera(m.mean, ppm)
     points, lm = _scan_of(m, truth, ppm, (1200, 1120))
-    config = RegistrationConfig(initial_fits=4, landmark_weight=[1.5, 0.5, 0.0], cg_tolerance=1e-8)
+    config = RegistrationConfig(initial_fits=4, landmark_weight=[1.5, 0.5, 0.0], cg_tolerance=1e-8, fit_landmark_weight=3)
     r = register(m, points, lm, ppm, config)
     err = np.linalg.norm(r.vertices - truth, axis=1)
     assert np.median(err) < 5e-3
