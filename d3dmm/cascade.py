@@ -46,8 +46,9 @@ class Cascade:
         Shape coefficients regressed (standard deviations).
     landmarks : (L,) int
         iBUG indices of the model landmarks sampled.
-    stages : list of ((d, n_shape + 6) float, (n_shape + 6,) float)
-        Per stage, features to parameter update.
+    stages : list of ((d, n_shape + 6) float32, (n_shape + 6,) float)
+        Per stage, features to parameter update (single precision: reading the
+        matrices is most of a stage's product, and the updates need no more digits).
     size : int
     canonical_scale : float, px/mm
     cell_px, n_cells : int
@@ -91,8 +92,8 @@ class Cascade:
         residual = (initial_landmarks - points) / self.size
         return np.concatenate([d.reshape(-1), np.nan_to_num(residual).reshape(-1)])
 
-    def run(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
-        """Apply the stages.
+    def run_params(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
+        """Apply the stages; the canonical parameters after each, and the frame.
 
         Parameters
         ----------
@@ -104,17 +105,32 @@ class Cascade:
 
         Returns
         -------
-        list of ((n_shape,) float, WeakPerspectivePose)
-            The start, then the estimate after each stage, in image pixels.
+        params : (stages + 1, n_shape + 6) float
+            The start, then the estimate after each stage, in the canonical frame.
+        frame : Frame
         """
         constants = constants or self.prepare(model)
         frame = self.frame(pose)
         hog = HogImage(frame.warp(image))
         lm_c = frame.to_canonical(initial_landmarks)
-        params = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])
-        history = [(alpha_std.copy(), pose)]
-        for w, b in self.stages:
-            params = params + self.features(hog, constants, params, lm_c) @ w + b
-            history.append((params[: self.n_shape].copy(),
-                            to_image_pose(WeakPerspectivePose.from_vector(params[self.n_shape :]), frame)))
-        return history
+        params = np.empty((len(self.stages) + 1, self.n_shape + 6))
+        params[0] = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])
+        for t, (w, b) in enumerate(self.stages):
+            f = self.features(hog, constants, params[t], lm_c).astype(w.dtype)
+            params[t + 1] = params[t] + f @ w + b
+        return params, frame
+
+    def to_image(self, params, frame):
+        """Canonical parameters ``(n_shape + 6,)`` as ``(alpha_std, WeakPerspectivePose)`` in image pixels."""
+        return params[: self.n_shape].copy(), to_image_pose(WeakPerspectivePose.from_vector(params[self.n_shape :]), frame)
+
+    def run(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
+        """Apply the stages (arguments as :meth:`run_params`).
+
+        Returns
+        -------
+        list of ((n_shape,) float, WeakPerspectivePose)
+            The start, then the estimate after each stage, in image pixels.
+        """
+        params, frame = self.run_params(model, image, alpha_std, pose, initial_landmarks, constants)
+        return [self.to_image(p, frame) for p in params]

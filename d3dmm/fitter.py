@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -36,23 +37,35 @@ class FitResult:
         Image pixels; ``pose.euler`` gives yaw, pitch, roll in degrees.
     vertices : (n, 3) float
         The fitted shape in image coordinates: x, y in pixels, z in pixels too (depth
-        scaled by the pose scale, so the mesh is a similarity of the face).
+        scaled by the pose scale, so the mesh is a similarity of the face). Computed
+        on first access (a fit needs only the parameters).
     landmarks : (68, 2) float, px
         The model's landmarks projected (NaN where the model defines none).
     initial_landmarks : (68, 2) float, px
         The detector's (or the caller's) landmarks the cascade started from.
     history : list of ((k_c,) float, WeakPerspectivePose)
-        The estimate before the first stage and after each one.
+        The estimate before the first stage and after each one (computed on first access).
     triangles : (m, 3) int
     """
 
     alpha: np.ndarray
     pose: object
-    vertices: np.ndarray
     landmarks: np.ndarray
     initial_landmarks: np.ndarray
-    history: list = field(default_factory=list)
-    triangles: np.ndarray = None
+    triangles: np.ndarray
+    shape_fn: object = field(repr=False)  # alpha -> (n, 3) model-frame shape, mm
+    params: np.ndarray = field(repr=False)  # (stages + 1, p) canonical parameters
+    to_image: object = field(repr=False)  # canonical parameters -> (alpha_std, pose)
+
+    @cached_property
+    def vertices(self):
+        rotated = self.shape_fn(self.alpha) @ self.pose.rotation.T
+        s = self.pose.scale
+        return np.column_stack([s * rotated[:, :2] + [self.pose.tx, self.pose.ty], s * rotated[:, 2]])
+
+    @cached_property
+    def history(self):
+        return [self.to_image(p) for p in self.params]
 
     @property
     def yaw_pitch_roll(self):
@@ -105,8 +118,14 @@ class Fitter:
         self.meta = dict(meta or {})
         self._constants = cascade.prepare(model)
         k = cascade.n_shape
-        # The result's shape needs only the regressed components: keep them contiguous.
-        self._basis_k = np.ascontiguousarray(model.basis[:, :k] * model.std[:k])
+        ids = model.landmark_ids[model.defined_landmarks]
+        rows = (3 * ids[:, None] + np.arange(3)).reshape(-1)
+        self._lm_mean = model.mean[ids]
+        self._lm_basis = model.basis[rows, :k] * model.std[:k]
+        self._mean_landmarks = model.landmarks()
+
+    def _shape(self, alpha):
+        return self.model.instance(alpha[: self.cascade.n_shape])
 
     # -- fitting ---------------------------------------------------------------
     def initial_pose(self, landmarks):
@@ -115,7 +134,7 @@ class Fitter:
         use = use[np.isfinite(landmarks[use]).all(axis=1)]
         if len(use) < 4:
             raise ValueError(f"landmarks: {len(use)} usable, need at least 4 the model defines")
-        return fit_pose(self.model.landmarks()[use], landmarks[use])
+        return fit_pose(self._mean_landmarks[use], landmarks[use])
 
     def fit(self, image, landmarks=None, box=None):
         """Fit the model to one image.
@@ -144,18 +163,17 @@ class Fitter:
             if np.isinf(landmarks).any():
                 raise ValueError("landmarks: infinite values (use NaN for unknown)")
         pose = self.initial_pose(landmarks)
-        history = self.cascade.run(self.model, image, np.zeros(self.cascade.n_shape), pose, landmarks,
-                                   self._constants)
-        alpha_std, pose = history[-1]
+        c = self.cascade
+        params, frame = c.run_params(self.model, image, np.zeros(c.n_shape), pose, landmarks, self._constants)
+        alpha_std, pose = c.to_image(params[-1], frame)
         alpha = np.zeros(self.model.n_components)
         alpha[: len(alpha_std)] = alpha_std * self.model.std[: len(alpha_std)]
-        shape = self.model.mean + (self._basis_k @ alpha_std).reshape(-1, 3)
-        rotated = shape @ pose.rotation.T
-        vertices = np.column_stack([pose.scale * rotated[:, :2] + [pose.tx, pose.ty], pose.scale * rotated[:, 2]])
+        # Only the landmarks are projected now; the whole shape when asked for.
+        lm_shape = self._lm_mean + (self._lm_basis @ alpha_std).reshape(-1, 3)
         projected = np.full((N_LANDMARKS, 2), np.nan)
-        ids = self.model.defined_landmarks
-        projected[ids] = vertices[self.model.landmark_ids[ids], :2]
-        return FitResult(alpha, pose, vertices, projected, landmarks, history, self.model.triangles)
+        projected[self.model.defined_landmarks] = pose.project(lm_shape)
+        return FitResult(alpha, pose, projected, landmarks, self.model.triangles, self._shape, params,
+                         lambda p: c.to_image(p, frame))
 
     def fit_many(self, images, landmarks=None, boxes=None):
         """Fit several images; ``landmarks`` and ``boxes`` are per-image lists (or None)."""
@@ -215,7 +233,7 @@ class Fitter:
         )
         cascade = Cascade(
             cm["n_shape"], r.get("cascade/landmarks", kind="iu", shape=(None,)),
-            [(r.get(f"cascade/w{t}", kind="f", finite=True).astype(np.float64), r.get(f"cascade/b{t}", kind="f", finite=True))
+            [(r.get(f"cascade/w{t}", kind="f", finite=True).astype(np.float32), r.get(f"cascade/b{t}", kind="f", finite=True))
              for t in range(cm["stages"])],
             cm["size"], cm["canonical_scale"], cm["cell_px"], cm["n_cells"],
         )

@@ -38,16 +38,18 @@ def orientation_channels(gray):
     g_col[:, 1:-1] = gray[:, 2:] - gray[:, :-2]
     magnitude = np.hypot(g_row, g_col)
     # The unsigned orientation, without arctan2: fold each gradient into the upper half
-    # plane, where the angle falls as its cosine rises, and count the bin edges passed.
+    # plane, where the angle falls as its cosine rises, and count the bin edges passed
+    # (cos <= edge, compared as g_col <= edge * magnitude to skip a division).
     flip = (g_row < 0) | ((g_row == 0) & (g_col < 0))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cos = np.where(flip, -g_col, g_col) / magnitude
-    cos = np.nan_to_num(cos, nan=1.0)
-    bins = np.searchsorted(-_EDGE_COS, -cos, side="right").astype(np.int32)
-    bins = np.minimum(bins, N_BINS - 1)
-    out = np.zeros(gray.shape + (N_BINS,), np.float32)
-    np.put_along_axis(out, bins[..., None], magnitude[..., None], axis=2)
-    return out
+    folded = np.where(flip, -g_col, g_col)
+    bins = np.zeros(gray.shape, np.int32)
+    for edge in _EDGE_COS.astype(np.float32):
+        bins += folded <= edge * magnitude
+    # A zero gradient passes every edge; it belongs in bin 0 (its magnitude is 0 anyway).
+    bins[magnitude == 0] = 0
+    out = np.zeros(gray.size * N_BINS, np.float32)
+    out[np.arange(gray.size) * N_BINS + bins.reshape(-1)] = magnitude.reshape(-1)
+    return out.reshape(gray.shape + (N_BINS,))
 
 
 class HogImage:

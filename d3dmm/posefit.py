@@ -11,7 +11,8 @@ from .rotation import matrix_to_rotvec, rotvec_to_matrix
 def _initial(points3d, points2d):
     """Affine camera by least squares, then its nearest scaled rotation."""
     a = np.column_stack([points3d, np.ones(len(points3d))])
-    cam, *_ = np.linalg.lstsq(a, points2d, rcond=None)  # (4, 2)
+    # Normal equations: a 4 x 4 solve is several times faster than lstsq's SVD here.
+    cam = np.linalg.solve(a.T @ a, a.T @ points2d)  # (4, 2)
     m = cam[:3].T  # (2, 3) = s * R[:2]
     u, sv, vt = np.linalg.svd(m, full_matrices=False)
     rows = u @ vt
@@ -44,22 +45,19 @@ def fit_pose(points3d, points2d, weights=None, iterations=4):
     w = np.ones(len(points3d)) if weights is None else np.asarray(weights, dtype=float)
     s, rot, t = _initial(points3d, points2d)
     log_s = np.log(max(s, 1e-12))
-    sw = np.sqrt(np.repeat(w, 2))
+    sw = np.sqrt(np.repeat(w, 2))[:, None]
+    # Rows alternate u, v; d pred / d (log s, omega, t) with the rotation applied on the left
+    # (R <- exp(omega) R): u = [s x0, 0, s x2, -s x1, 1, 0], v = [s x1, -s x2, 0, s x0, 0, 1].
+    j = np.zeros((len(points3d), 2, 6))
+    j[:, 0, 4] = 1.0
+    j[:, 1, 5] = 1.0
     for _ in range(iterations):
-        x = points3d @ rot.T  # (L, 3)
-        s = np.exp(log_s)
-        pred = s * x[:, :2] + t
-        r = (points2d - pred).reshape(-1)
-        # d pred / d omega (rotation applied on the left: R <- exp(omega) R): s * ([omega]x x)[:2]
-        j = np.zeros((len(x), 2, 6))
-        j[:, 0, 0] = s * x[:, 0]
-        j[:, 1, 0] = s * x[:, 1]
-        j[:, 0, 1:4] = s * np.stack([np.zeros(len(x)), x[:, 2], -x[:, 1]], axis=1)
-        j[:, 1, 1:4] = s * np.stack([-x[:, 2], np.zeros(len(x)), x[:, 0]], axis=1)
-        j[:, 0, 4] = 1.0
-        j[:, 1, 5] = 1.0
-        j = j.reshape(-1, 6) * sw[:, None]
-        step = np.linalg.solve(j.T @ j, j.T @ (r * sw))
+        sx = np.exp(log_s) * (points3d @ rot.T)  # (L, 3)
+        r = (points2d - sx[:, :2] - t).reshape(-1)
+        j[:, 0, 0], j[:, 0, 2], j[:, 0, 3] = sx[:, 0], sx[:, 2], -sx[:, 1]
+        j[:, 1, 0], j[:, 1, 1], j[:, 1, 3] = sx[:, 1], -sx[:, 2], sx[:, 0]
+        jw = j.reshape(-1, 6) * sw
+        step = np.linalg.solve(jw.T @ jw, jw.T @ (r * sw[:, 0]))
         log_s += step[0]
         rot = rotvec_to_matrix(step[1:4]) @ rot
         t = t + step[4:6]

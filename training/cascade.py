@@ -96,7 +96,7 @@ class CascadeTrainer:
             stage_errors = self._errors(updated, goal, scale, train, held)
             if stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:
                 break  # this stage would not help faces it has not seen
-            cascade.stages.append((w.astype(np.float64), b))
+            cascade.stages.append((w.astype(np.float32), b))
             current = updated
             errors.append(stage_errors)
             chosen.append(lam)
