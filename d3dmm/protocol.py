@@ -7,6 +7,9 @@ Where the fitted surface does not cover such a pixel, the nearest covered fitted
 is taken, so a smaller face gains nothing; the covered fraction is reported. The
 depth offset that weak perspective cannot know is removed once per sample: the
 median of (fitted - scan) over the face pixels.
+
+:meth:`SampleScorer.score_rigid` scores the same fit after a rigid ICP alignment (no
+scale) of its face to the scan's face points, which separates shape from pose.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .metrics import fitted_depth, region_masks, rmse
+from .rigid import rigid_icp
 
 
 @dataclass(frozen=True)
@@ -74,10 +78,29 @@ class SampleScorer:
             self.face_c = masks["face"] & np.isfinite(self.complete)
             self.comp_c = masks["facial_component"] & np.isfinite(self.complete)
 
+    def score_rigid(self, fitted_vertices):
+        """:meth:`score` after moving the fit rigidly onto the scan.
+
+        The fit's face-region vertices are aligned by trimmed ICP to the scan's valid
+        points inside the true face region.
+
+        Returns
+        -------
+        DepthError
+        """
+        fitted_vertices = np.asarray(fitted_vertices, dtype=float)
+        target = self.sample.points[self.face]
+        rotation, translation = rigid_icp(fitted_vertices[self.model.regions["face"]], target)
+        return self.score(fitted_vertices @ rotation.T + translation)
+
+    def fitted(self, fitted_vertices):
+        """The fit's depth image ``(H, W)`` mm (nearest-filled), its removed offset (mm) and coverage mask."""
+        fitted, covered = fitted_depth(fitted_vertices, self.model.triangles, self.shape, self.sample.pixels_per_mm)
+        return fitted, float(np.median((fitted - self.scan)[self.face])), covered
+
     def score(self, fitted_vertices):
         """The :class:`DepthError` of fitted vertices ``(n, 3)`` (mm, the sample's camera frame)."""
-        fitted, covered = fitted_depth(fitted_vertices, self.model.triangles, self.shape, self.sample.pixels_per_mm)
-        offset = float(np.median((fitted - self.scan)[self.face]))
+        fitted, offset, covered = self.fitted(fitted_vertices)
         fitted = fitted - offset
         if self.complete is not None:
             face_complete = rmse(fitted, self.complete, self.face_c)

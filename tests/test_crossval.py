@@ -60,6 +60,16 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     lo, hi = summary["ours"]["ratio_to_landmark_ci95"]["face"]
     assert lo <= summary["ours"]["ratio_to_landmark"]["face"] <= hi
     assert ("eos" in summary) == ("eos" in results["samples"][0])
+    # Rigid alignment only lowers the error of the registration targets' near-exact fits a
+    # little, and never raises anyone's much (it minimises distance, not depth RMSE).
+    for m in ("ours", "landmark", "mean_shape"):
+        assert summary[m]["face_rigid"] < summary[m]["face"] * 1.1
+    for name in ("ced_face.png", "ced_facial_component.png", "samples.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({name})" in (out / "report.md").read_text()
+    fits = np.load(out / "folds" / "fold00_fits.npz", allow_pickle=False)
+    fold0 = [r for r in results["samples"] if r["fold"] == 0]
+    assert fits["ours/pose"].shape == (len(fold0), 7) and fits["landmark/alpha"].shape[0] == len(fold0)
     # Resume: a lost fold is recomputed, the others are kept.
     kept = out / "folds" / "fold00.json"
     stamp = kept.stat().st_mtime_ns

@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from d3dmm.pose import WeakPerspectivePose
-from d3dmm.protocol import depth_error
+from d3dmm.protocol import SampleScorer, depth_error
 from d3dmm.render import MeshRenderer
+from d3dmm.rigid import rigid_icp
 from d3dmm.sample import Sample
 
 
@@ -56,3 +58,28 @@ def test_needs_true_regions(small_model):
     sample.vertices = None
     with pytest.raises(ValueError, match="pass region_vertices"):
         depth_error(small_model, np.zeros((small_model.n_vertices, 3)), sample)
+
+
+def test_rigid_icp_recovers_a_known_motion(small_model):
+    rng = np.random.default_rng(7)
+    surface = small_model.instance(small_model.sample_alpha(rng))
+    r = Rotation.from_euler("xyz", [3.0, -4.0, 2.0], degrees=True).as_matrix()
+    t = np.array([2.0, -3.0, 4.0])
+    moved = (surface - surface.mean(axis=0)) @ r.T + t  # the source, displaced
+    rot, trans = rigid_icp(moved, surface - surface.mean(axis=0), trim=1.0)
+    back = moved @ rot.T + trans
+    assert np.abs(back - (surface - surface.mean(axis=0))).max() < 1e-3
+
+
+def test_rigid_score_removes_a_pose_error_but_not_a_shape_error(small_model):
+    rng = np.random.default_rng(8)
+    alpha = small_model.sample_alpha(rng)
+    sample, pose = _sample(small_model, alpha)
+    scorer = SampleScorer(small_model, sample)
+    tilted = WeakPerspectivePose.from_euler(pose.scale, 19, -2, 3, tx=pose.tx, ty=pose.ty, depth_offset=900)
+    wrong_pose = tilted.to_camera(small_model.instance(alpha), sample.pixels_per_mm)
+    assert scorer.score(wrong_pose).face > 1.0
+    # What is left is point-to-point ICP on a scan sampled every 0.8 mm.
+    assert scorer.score_rigid(wrong_pose).face < 0.15
+    wrong_shape = pose.to_camera(small_model.instance(-alpha), sample.pixels_per_mm)
+    assert scorer.score_rigid(wrong_shape).face > 0.5 * scorer.score(wrong_shape).face > 0.5

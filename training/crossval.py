@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from d3dmm.canonical import landmark_box
-from d3dmm.fileio import write_json, write_text
+from d3dmm.fileio import save_npz, write_json, write_text
 from d3dmm.model_io import load_model_npz
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.protocol import SampleScorer
@@ -30,6 +30,7 @@ from .detector import disturb_box
 from .train import TrainingImage, train_fitter
 
 METHODS = ("ours", "landmark", "eos", "mean_shape", "targets")
+FIGURE_METHODS = ("ours", "landmark")  # whose fits are kept for the Figure-8 panel
 REGIONS = ("face", "facial_component")
 
 
@@ -60,8 +61,12 @@ def _pose_errors(pose, truth):
             "scale_rel": float(abs(pose.scale / truth.scale - 1))}
 
 
-def run_fold(model, files, targets, fold_of, fold, config, seed):
-    """Train on the other folds, test on this one; returns a JSON-serialisable record."""
+def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None):
+    """Train on the other folds, test on this one; returns a JSON-serialisable record.
+
+    With ``fits_path``, the test samples' fits by the methods in ``FIGURE_METHODS``
+    (shape coefficients ``(m, k)`` mm, full pose vectors ``(m, 7)``) go to that ``.npz``.
+    """
     train_idx = np.flatnonzero(fold_of != fold)
     test_idx = np.flatnonzero(fold_of == fold)
     images = []
@@ -89,13 +94,21 @@ def run_fold(model, files, targets, fold_of, fold, config, seed):
                       for v in config.evaluation.eos_lambdas]
         eos_lam = float(config.evaluation.eos_lambdas[int(np.argmin(eos_scores))])
     del images
-    rows = []
+    rows, kept = [], {m: ([], []) for m in FIGURE_METHODS}
     for i in test_idx:
         s = load_sample(files[i])
         lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-        row = score_sample(model, fitter, s, lm, lam, eos, eos_lam, targets[i])
-        row.update(sample=str(files[i]), fold=int(fold))
+        fits = {}
+        row = score_sample(model, fitter, s, lm, lam, eos, eos_lam, targets[i], fits_out=fits)
+        row.update(sample=str(files[i]), fold=int(fold), landmarks=np.round(lm, 2).tolist())
         rows.append(row)
+        for m in FIGURE_METHODS:
+            alpha = np.zeros(model.n_components)
+            alpha[: len(fits[m][0])] = fits[m][0]
+            kept[m][0].append(alpha)
+            kept[m][1].append(fits[m][1].full_vector)
+    if fits_path is not None:
+        save_npz(fits_path, {f"{m}/{k}": np.asarray(v) for m, (a, p) in kept.items() for k, v in (("alpha", a), ("pose", p))})
     return {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
             "landmark_lambda": lam, "landmark_lambda_scores": lam_scores,
             "eos_lambda": eos_lam, "eos_lambda_scores": eos_scores,
@@ -129,14 +142,20 @@ def bootstrap_ratio(rows, method, region, n, seed):
     return [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))]
 
 
-def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, target=None):
+def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, target=None, fits_out=None):
     """Every method's fit of one sample from the same initial landmarks, scored by the protocol.
+
+    Parameters
+    ----------
+    fits_out : dict, optional
+        Receives each method's ``(alpha, pose)`` (for figures).
 
     Returns
     -------
     dict
-        Per method: RMSE per region (against the scan and the complete depth), coverage,
-        and pose errors when the sample has a true pose.
+        Per method: RMSE per region (against the scan and the complete depth), the same
+        after a rigid alignment (``*_rigid``), coverage, and pose errors when the sample
+        has a true pose.
     """
     t0 = time.perf_counter()
     ours = fitter.fit(sample.image, landmarks=landmarks)
@@ -147,13 +166,17 @@ def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, 
         fits["targets"] = target
     if eos is not None:
         fits["eos"] = eos.fit(landmarks, sample.image.shape[:2], lambda_identity=eos_lam)
+    if fits_out is not None:
+        fits_out.update(fits)
     truth = WeakPerspectivePose.from_vector(sample.pose) if sample.pose is not None else None
     row = {"identity": sample.identity, "ours_seconds": seconds}
     scorer = SampleScorer(model, sample)
     for name, (alpha, pose) in fits.items():
-        e = _score(model, scorer, alpha, pose)
+        vertices = pose.to_camera(model.instance(alpha), sample.pixels_per_mm)
+        e, rigid = scorer.score(vertices), scorer.score_rigid(vertices)
         row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
-                     "facial_component_complete": e.facial_component_complete, "coverage": e.coverage}
+                     "facial_component_complete": e.facial_component_complete, "coverage": e.coverage,
+                     "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component}
         if truth is not None:
             row[name].update(_pose_errors(pose, truth))
     return row
@@ -216,7 +239,7 @@ def summarise(rows, bootstrap=1000, seed=0):
     methods = [m for m in METHODS if m in rows[0]]
     for m in methods:
         summary[m] = {r: float(np.mean([row[m][r] for row in rows])) for r in REGIONS}
-        for key in ("yaw_deg", "pitch_deg", "roll_deg", "scale_rel"):
+        for key in ("face_rigid", "facial_component_rigid", "yaw_deg", "pitch_deg", "roll_deg", "scale_rel"):
             if key in rows[0][m]:
                 summary[m][key] = float(np.mean([row[m][key] for row in rows]))
     for m in methods:
@@ -225,8 +248,8 @@ def summarise(rows, bootstrap=1000, seed=0):
     return summary
 
 
-def report_markdown(summary, title):
-    """A table like the paper's Table II, as Markdown."""
+def report_markdown(summary, title, figures=()):
+    """A table like the paper's Table II, as Markdown, then the rigidly aligned errors and the figures."""
     lines = [f"# {title}", "",
              "Mean depth RMSE (mm) against the scan, offset removed; ratio to the landmark-based fit.", "",
              "| method | facial component | full face | ratio (component) [95% CI] | ratio (face) [95% CI] "
@@ -241,6 +264,13 @@ def report_markdown(summary, title):
                      f"{ratio['facial_component']:.3f} [{ci['facial_component'][0]:.2f}, {ci['facial_component'][1]:.2f}] | "
                      f"{ratio['face']:.3f} [{ci['face'][0]:.2f}, {ci['face'][1]:.2f}] | "
                      f"{s.get('yaw_deg', float('nan')):.2f} | {s.get('pitch_deg', float('nan')):.2f} |")
+    if all("face_rigid" in summary[m] for m in METHODS if m in summary):
+        lines += ["", "After a rigid ICP alignment of each fit to the scan (no scale), which isolates the shape:", "",
+                  "| method | facial component | full face |", "|---|---|---|"]
+        lines += [f"| {m} | {summary[m]['facial_component_rigid']:.3f} | {summary[m]['face_rigid']:.3f} |"
+                  for m in METHODS if m in summary]
+    for f in figures:
+        lines += ["", f"![{Path(f).stem}]({Path(f).name})"]
     return "\n".join(lines) + "\n"
 
 
@@ -282,11 +312,17 @@ def crossval(config, out, progress=True):
     for fold in tqdm(range(config.evaluation.folds), desc="folds", disable=not progress):
         path = out / "folds" / f"fold{fold:02d}.json"
         if not path.is_file():
-            write_json(path, run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed))
+            # The fits first: a fold counts as done only once its JSON exists.
+            write_json(path, run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed,
+                                      fits_path=out / "folds" / f"fold{fold:02d}_fits.npz"))
         rows.extend(json.loads(path.read_text())["samples"])
     result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed)
+    from .plots import ced_plots, sample_figure
+
+    figures = ced_plots(rows, out)
+    figures.append(sample_figure(model, rows, out / "folds", out / "samples.png"))
     write_json(out / "results.json", {"summary": result, "samples": rows, "registration": summary,
                                       "n_samples": len(rows), "folds": config.evaluation.folds})
     write_text(out / "report.md", report_markdown(
-        result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds"))
+        result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds", figures))
     return result
