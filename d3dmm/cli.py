@@ -201,6 +201,23 @@ def _cmd_crossval(args):
     return 0
 
 
+def _cmd_learning_curve(args):
+    from .config import load_config
+
+    config = load_config(args.config)
+    try:
+        sizes = [int(v) for v in args.sizes.split(",")]
+    except ValueError:
+        raise ValueError(f"--sizes: expected comma-separated integers, got {args.sizes!r}") from None
+    from training.learning_curve import learning_curve
+
+    points = learning_curve(config, args.out, sizes, test_identities=args.test_identities)
+    for p in points:
+        means = {m: round(v["face"], 3) for m, v in p["summary"].items()}
+        print(json.dumps({"identities": p["identities"], "face_rmse_mm": means}))
+    return 0
+
+
 def _cmd_evaluate(args):
     from .config import load_config
     from .fitter import Fitter
@@ -268,6 +285,17 @@ def build_parser():
     _add_config(p)
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_crossval)
+
+    p = sub.add_parser("learning-curve", help="mean RMSE per method against the number of training identities",
+                       description="One sample per identity; a fixed test set; per size, the fitter and the "
+                                   "baselines' lambdas learn from the first N identities only. Resumable; writes "
+                                   "learning_curve.json and learning_curve.png.")
+    _add_config(p)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--sizes", default="100,200,400,800,1600,2400", metavar="N,N,...",
+                   help="training identity counts (default 100,200,400,800,1600,2400)")
+    p.add_argument("--test-identities", type=int, default=100, metavar="N")
+    p.set_defaults(func=_cmd_learning_curve)
 
     p = sub.add_parser("evaluate", help="score one trained fitter on a data set with the protocol",
                        description="Depth RMSE per method and region against the scans; results.json and report.md.")

@@ -87,3 +87,26 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     scored = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert scored["n_samples"] == 18 and result["targets"]["face"] < result["landmark"]["face"]
     assert (tmp_path / "eval" / "report.md").read_text().startswith("# Evaluation of one fitter: 18 samples")
+
+
+def test_learning_curve_trains_on_the_first_n_identities_and_resumes(tmp_path):
+    from training.learning_curve import check_sizes, learning_curve
+
+    path = tmp_path / "c.toml"
+    path.write_text(CONFIG)
+    config = load_config(path)
+    out = tmp_path / "lc"
+    points = learning_curve(config, out, [6, 3], test_identities=4, progress=False)
+    assert [p["identities"] for p in points] == [3, 6]
+    assert all(p["test_samples"] == 4 for p in points)
+    assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    # 6 training + 4 test identities, one sample each.
+    assert len(json.loads((out / "data" / "manifest.json").read_text())["samples"]) == 10
+    stamp = (out / "points" / "n000003.json").stat().st_mtime_ns
+    again = learning_curve(config, out, [3, 6], test_identities=4, progress=False)
+    assert (out / "points" / "n000003.json").stat().st_mtime_ns == stamp
+    assert again == points
+    with pytest.raises(ValueError, match="other settings"):
+        learning_curve(config, out, [3, 8], test_identities=4, progress=False)
+    with pytest.raises(ValueError, match="at least 2, got \\[1, 5\\]"):
+        check_sizes([5, 1])

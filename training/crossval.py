@@ -64,10 +64,11 @@ def _pose_errors(pose, truth):
 def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None):
     """Train on the other folds, test on this one; returns a JSON-serialisable record.
 
-    With ``fits_path``, the test samples' fits by the methods in ``FIGURE_METHODS``
+    Samples whose ``fold_of`` is negative are neither trained on nor tested. With
+    ``fits_path``, the test samples' fits by the methods in ``FIGURE_METHODS``
     (shape coefficients ``(m, k)`` mm, full pose vectors ``(m, 7)``) go to that ``.npz``.
     """
-    train_idx = np.flatnonzero(fold_of != fold)
+    train_idx = np.flatnonzero((fold_of != fold) & (fold_of >= 0))  # a negative fold: left out
     test_idx = np.flatnonzero(fold_of == fold)
     images = []
     for i in train_idx:
