@@ -97,6 +97,7 @@ class RegistrationConfig:
     stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.5])  # NICP stiffness per level
     landmark_weight: list = field(default_factory=lambda: [1.5, 0.5, 0.0])  # landmark weight per level
     iterations_per_level: int = 2
+    shared_preconditioner: bool = True  # precondition CG with one factor per template (else one per scan)
     refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
     cg_tolerance: float = 1e-3  # relative residual at which a step's conjugate gradients stop
     fill_weight: float = 1.0  # weight of a model-filled target relative to an observed one

@@ -12,7 +12,11 @@ toward their weighted mean). Its normal equations are ``A X = B`` with
 ``A = alpha^2 (L kron G^2) + blockdiag(w_i^2 v~_i v~_i^T)``, ``L`` the edge Laplacian:
 the pattern is fixed per template, so it is computed once and only values change.
 Coordinates are centred and scaled to about unit size so ``gamma = 1`` balances the
-linear and translational parts.
+linear and translational parts, and may be rotated into the model's orientation: the
+cost is invariant to a rotation of the frame (stiffness and data term are Frobenius
+norms, and ``G`` commutes with ``diag(R, 1)``), and in the model's orientation the
+normal matrices of different scans differ only by the face's shape and the weights,
+so one factor per template preconditions them all (:func:`reference_factor`).
 """
 
 from __future__ import annotations
@@ -91,15 +95,19 @@ class NICPSystem:
         Weight of the translational part in the stiffness term.
     scale_mm : float, optional
         Coordinate unit; default the template's RMS radius.
+    rotation : (3, 3) float, optional
+        The template's orientation (model to camera); the system is set up in the
+        model's orientation, which changes no solution.
     """
 
-    def __init__(self, vertices, triangles, gamma=1.0, scale_mm=None):
+    def __init__(self, vertices, triangles, gamma=1.0, scale_mm=None, rotation=None):
         vertices = np.asarray(vertices, dtype=float)
         n = len(vertices)
         self.n = n
         self.centre = vertices.mean(axis=0)
         self.unit = float(scale_mm or np.sqrt(np.mean(np.sum((vertices - self.centre) ** 2, axis=1))))
-        v = (vertices - self.centre) / self.unit
+        self.rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=float)
+        v = (vertices - self.centre) @ self.rotation / self.unit
         self.vh = np.column_stack([v, np.ones(n)])  # (n, 4)
         pattern = _pattern(n, triangles, gamma)
         self.edges = pattern.edges
@@ -124,13 +132,13 @@ class NICPSystem:
 
     def rhs(self, weights2, targets):
         """Right-hand side ``(4n, 3)`` for targets ``(n, 3)`` in mm."""
-        u = (np.asarray(targets, dtype=float) - self.centre) / self.unit
+        u = (np.asarray(targets, dtype=float) - self.centre) @ self.rotation / self.unit
         return (weights2[:, None, None] * self.vh[:, :, None] * u[:, None, :]).reshape(self.size, 3)
 
     def apply(self, x):
         """Deformed vertices ``(n, 3)`` in mm for transforms ``x`` (4n, 3)."""
         x = x.reshape(self.n, 4, 3)
-        return np.einsum("na,nac->nc", self.vh, x) * self.unit + self.centre
+        return np.einsum("na,nac->nc", self.vh, x) * self.unit @ self.rotation.T + self.centre
 
     def factor(self, alpha, weights2):
         """Cholesky-factor the normal matrix (cholespy reads its lower triangle)."""
@@ -143,6 +151,11 @@ class NICPSystem:
         self._factor = CholeskySolverF(self.size, lower.indptr.astype(np.int32), lower.indices.astype(np.int32),
                                        lower.data.astype(np.float32), MatrixType.CSC)
         self.factorisations += 1
+
+    def adopt_factor(self, factor):
+        """Precondition with ``factor`` (of a similar system, e.g. :func:`reference_factor`)
+        until CG fails to converge, when this system gets its own. The warm start stays."""
+        self._factor = factor
 
     def _precondition(self, r):
         out = np.zeros(r.shape, dtype=np.float32)
@@ -194,3 +207,21 @@ class NICPSystem:
             p = z + (rz_new / rz) * p
             rz = rz_new
         return x, False
+
+
+_REFERENCE = {}
+
+
+def reference_factor(mean, triangles, alpha, gamma=1.0):
+    """A cached single-precision factor of the system of a template's mean shape (model
+    orientation, unit weights, stiffness ``alpha``), to precondition every scan's system."""
+    mean = np.ascontiguousarray(mean, dtype=np.float64)
+    key = (float(alpha), float(gamma), hashlib.sha1(mean.tobytes()).hexdigest(),
+           hashlib.sha1(np.ascontiguousarray(triangles, dtype=np.int64).tobytes()).hexdigest())
+    if key not in _REFERENCE:
+        if len(_REFERENCE) > 4:
+            _REFERENCE.clear()
+        system = NICPSystem(mean, triangles, gamma)
+        system.factor(alpha, np.ones(len(mean)))
+        _REFERENCE[key] = system._factor
+    return _REFERENCE[key]

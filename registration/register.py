@@ -24,7 +24,7 @@ from d3dmm.render import vertex_normals
 
 from .fit import ModelFit, fit_model
 from .lift import lift_landmarks
-from .nicp import NICPSystem
+from .nicp import NICPSystem, reference_factor
 from .scan import Matching, Scan
 
 MIN_LANDMARKS = 4
@@ -168,7 +168,7 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
         fit = fit_to_scan(raw, accepted, scan_normals, fit, START_FIT_ITERATIONS)
     start = fit.vertices(model)
 
-    system = NICPSystem(start, model.triangles)
+    system = NICPSystem(start, model.triangles, rotation=fit.rotation)
     vertices = start
     diagnostics = []
     lm_mask = np.zeros(model.n_vertices, dtype=bool)
@@ -199,7 +199,10 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
                 targets = np.where(lm_mask[:, None], (w2[:, None] * targets + b2[:, None] * lm_target_full)
                                    / np.maximum(merged, 1e-12)[:, None], targets)
                 w2 = merged
-            refactor = it == 0 and (level == 0 or c.refactor_each_level)
+            if c.shared_preconditioner and it == 0:
+                # One cached factor per template and stiffness level: no factorisation per scan.
+                system.adopt_factor(reference_factor(model.mean, model.triangles, alpha))
+            refactor = it == 0 and not c.shared_preconditioner and (level == 0 or c.refactor_each_level)
             vertices = system.solve(alpha, w2, targets, refactor=refactor, rtol=c.cg_tolerance)
             diagnostics.append({
                 "stiffness": alpha, "landmark_weight": beta, "accepted_fraction": float(accepted.mean()),

@@ -42,6 +42,15 @@ def test_nicp_step_matches_dense_reference():
     x = np.linalg.solve(dense, d.T @ (w2[:, None] * u))
     reference = (d @ x) * system.unit + system.centre
     assert np.abs(system.solve(alpha, w2, targets, rtol=1e-12, max_cg=100) - reference).max() < 1e-8
+    # The same step set up in a rotated frame, preconditioned by another system's factor
+    # (the unrotated mesh's, unit weights, other stiffness): the same deformed vertices.
+    rotation = WeakPerspectivePose.from_euler(1.0, 25, -10, 5).rotation
+    rotated = NICPSystem(mesh.vertices, mesh.faces, gamma=0.5, rotation=rotation)
+    other = NICPSystem(mesh.vertices, mesh.faces, gamma=0.5)
+    other.factor(2.0, np.ones(n))
+    rotated.adopt_factor(other._factor)
+    assert np.abs(rotated.solve(alpha, w2, targets, rtol=1e-12, max_cg=200) - reference).max() < 1e-8
+    assert rotated.factorisations == 0
 
 
 def test_lift_drops_landmarks_in_holes():
