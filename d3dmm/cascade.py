@@ -20,6 +20,7 @@ from .canonical import Frame
 from .hog import HogImage
 from .pose import WeakPerspectivePose
 from .render import vertex_normals
+from .rotation import rotvec_to_matrix
 
 
 def to_canonical_pose(pose, frame):
@@ -81,9 +82,10 @@ class Cascade:
         """Projected landmarks (L, 2) and visibility (L,) for canonical parameters ``params``."""
         mean, basis, normals = constants
         shape = mean + (basis @ params[: self.n_shape]).reshape(-1, 3)
-        pose = WeakPerspectivePose.from_vector(params[self.n_shape :])
-        visible = (normals @ pose.rotation.T)[:, 2] < 0
-        return pose.project(shape), visible
+        p = params[self.n_shape :]
+        rotation = rotvec_to_matrix(p[1:4])  # once for both uses (as WeakPerspectivePose.project)
+        visible = normals @ rotation[2] < 0
+        return np.exp(p[0]) * (shape @ rotation[:2].T) + p[4:6], visible
 
     def features(self, hog, constants, params, initial_landmarks):
         """(d,) float: masked HOG at the projected landmarks, then the initial-landmark residuals."""

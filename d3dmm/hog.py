@@ -66,6 +66,7 @@ class HogImage:
         self.shape = (h, w)
         # float64 sums: float32 would lose the small cells' precision in the large totals.
         self.integral = cv2.integral(channels, sdepth=cv2.CV_64F)
+        self._rows = self.integral.reshape(-1, N_BINS)  # one row per integral pixel, for np.take
 
     def cells(self, points, cell_px, n_cells):
         """Mean orientation histograms of the ``n_cells x n_cells`` cells centred on each point.
@@ -88,7 +89,8 @@ class HogImage:
         x_edges = np.clip(np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets, 0, w)
         y_edges = np.clip(np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets, 0, h)
         # One gather of the (n_cells + 1)^2 cell corners per point, then differences.
-        corners = self.integral[y_edges[:, :, None], x_edges[:, None, :]]  # (L, n+1, n+1, 9)
+        flat = y_edges[:, :, None] * (w + 1) + x_edges[:, None, :]
+        corners = np.take(self._rows, flat, axis=0)  # (L, n+1, n+1, 9); take beats 2-D fancy indexing
         sums = corners[:, 1:, 1:] - corners[:, :-1, 1:] - corners[:, 1:, :-1] + corners[:, :-1, :-1]
         dy = np.diff(y_edges, axis=1)[:, :, None]
         dx = np.diff(x_edges, axis=1)[:, None, :]

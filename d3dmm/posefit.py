@@ -16,7 +16,8 @@ def _initial(points3d, points2d):
     m = cam[:3].T  # (2, 3) = s * R[:2]
     u, sv, vt = np.linalg.svd(m, full_matrices=False)
     rows = u @ vt
-    rot = np.vstack([rows, np.cross(rows[0], rows[1])])
+    (a0, a1, a2), (b0, b1, b2) = rows
+    rot = np.array([rows[0], rows[1], [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]])
     return float(np.mean(sv)), rot, cam[3]
 
 
