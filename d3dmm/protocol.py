@@ -89,12 +89,23 @@ class SampleScorer:
         DepthError
         """
         fitted_vertices = np.asarray(fitted_vertices, dtype=float)
+        # Weak perspective does not know the depth: move the fit to the scan's depth first
+        # (the median depth difference at the face vertices' pixels), or ICP starts far away.
+        ppm = self.sample.pixels_per_mm
+        face_vertices = fitted_vertices[self.model.regions["face"]]
+        cols = np.clip(np.rint(face_vertices[:, 0] * ppm).astype(int), 0, self.shape[1] - 1)
+        rows = np.clip(np.rint(face_vertices[:, 1] * ppm).astype(int), 0, self.shape[0] - 1)
+        on_face = self.face[rows, cols]
+        if on_face.any():
+            shift = np.median(face_vertices[on_face, 2] - self.scan[rows[on_face], cols[on_face]])
+            fitted_vertices = fitted_vertices - [0.0, 0.0, shift]
+            face_vertices = face_vertices - [0.0, 0.0, shift]
         # Every other scan row and column and every third face vertex: ample for six
         # degrees of freedom, and 20-30 times faster than all of them.
         sparse = np.zeros_like(self.face)
         sparse[::2, ::2] = True
         target = self.sample.points[self.face & sparse]
-        source = fitted_vertices[self.model.regions["face"]][::3]
+        source = face_vertices[::3]
         # 10 iterations: the RMSE after them is within 0.05 mm of that after 60.
         rotation, translation = rigid_icp(source, target, iterations=10)
         return self.score(fitted_vertices @ rotation.T + translation)

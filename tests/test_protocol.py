@@ -76,7 +76,8 @@ def test_rigid_score_removes_a_pose_error_but_not_a_shape_error(small_model):
     alpha = small_model.sample_alpha(rng)
     sample, pose = _sample(small_model, alpha)
     scorer = SampleScorer(small_model, sample)
-    tilted = WeakPerspectivePose.from_euler(pose.scale, 19, -2, 3, tx=pose.tx, ty=pose.ty, depth_offset=900)
+    # depth_offset 0: weak perspective does not know the depth (the scan is at 900 mm).
+    tilted = WeakPerspectivePose.from_euler(pose.scale, 19, -2, 3, tx=pose.tx, ty=pose.ty, depth_offset=0)
     wrong_pose = tilted.to_camera(small_model.instance(alpha), sample.pixels_per_mm)
     assert scorer.score(wrong_pose).face > 1.0
     # What is left is point-to-point ICP on a scan sampled every 0.8 mm.
