@@ -60,10 +60,9 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     lo, hi = summary["ours"]["ratio_to_landmark_ci95"]["face"]
     assert lo <= summary["ours"]["ratio_to_landmark"]["face"] <= hi
     assert ("eos" in summary) == ("eos" in results["samples"][0])
-    # Rigid alignment only lowers the error of the registration targets' near-exact fits a
-    # little, and never raises anyone's much (it minimises distance, not depth RMSE).
+    # A rigid alignment removes the fitted methods' pose errors, so it lowers their RMSE.
     for m in ("ours", "landmark", "mean_shape"):
-        assert summary[m]["face_rigid"] < summary[m]["face"] * 1.1
+        assert summary[m]["face_rigid"] < 0.95 * summary[m]["face"]
     for name in ("ced_face.png", "ced_facial_component.png", "samples.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"]({name})" in (out / "report.md").read_text()
