@@ -19,7 +19,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
-from d3dmm.fileio import write_json
+from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model
 from d3dmm.sample import load_sample
 from d3dmm.targets import Target, save_target
@@ -132,15 +132,21 @@ def register_dataset(data_dir, out_dir, model_path=None, config=None, n_jobs=1, 
     elapsed = time.perf_counter() - start
     ok = [r for r in records if r["ok"]]
     failures = [{"sample": r["sample"], "error": r["error"]} for r in records if not r["ok"]]
+    # The means cover every target in the directory, those of earlier runs too (their meta).
+    done = {r["sample"] for r in ok}
+    earlier = [NpzReader(target_path(out_dir, s)).json("meta") for s in samples
+               if str(s) not in done and target_path(out_dir, s).is_file()]
+    every = ok + earlier
     summary = {
         "n_samples": len(samples),
         "skipped_existing": len(samples) - len(todo),
         "registered": len(ok),
+        "targets": len(every),
         "failed": len(failures),
         "failures": failures,
-        "mean_scan_residual_mm": float(np.mean([r["scan_residual_mm"] for r in ok])) if ok else None,
-        "mean_target_rms_mm": float(np.mean([r["target_rms_mm"] for r in ok])) if ok else None,
-        "mean_seconds_per_scan": float(np.mean([r["seconds"] for r in ok])) if ok else None,
+        "mean_scan_residual_mm": float(np.mean([r["scan_residual_mm"] for r in every])) if every else None,
+        "mean_target_rms_mm": float(np.mean([r["target_rms_mm"] for r in every])) if every else None,
+        "mean_seconds_per_scan": float(np.mean([r["seconds"] for r in every])) if every else None,
         "wall_seconds": elapsed,
     }
     write_json(out_dir / "summary.json", summary)

@@ -202,6 +202,9 @@ def test_batch_isolates_failures_and_resumes(tiny_dataset, tmp_path):
     shutil.copy(tiny_dataset / "samples" / "000001.npz", data / "samples" / "000001.npz")
     again = register_dataset(data, out, progress=False)
     assert again["skipped_existing"] == 2 and again["registered"] == 1 and again["failed"] == 0
+    # The means cover the earlier run's targets as well as this run's.
+    residuals = [load_target(out / "targets" / f"{i:06d}.npz").meta["scan_residual_mm"] for i in range(3)]
+    assert again["targets"] == 3 and again["mean_scan_residual_mm"] == pytest.approx(np.mean(residuals))
     assert (out / "targets" / "000000.npz").stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="other data, model or settings"):
         register_dataset(data, out, config=RegistrationConfig(prior=False), progress=False)
