@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .canonical import Frame
-from .hog import HogImage
+from .hog import FEATURES
 from .pose import WeakPerspectivePose
 from .render import vertex_normals
 from .rotation import rotvec_to_matrix
@@ -53,6 +53,8 @@ class Cascade:
     size : int
     canonical_scale : float, px/mm
     cell_px, n_cells : int
+    feature_kind : str
+        ``"hog"`` (default) or ``"patches"`` (raw intensity cells, see :mod:`d3dmm.hog`).
     """
 
     n_shape: int
@@ -62,6 +64,15 @@ class Cascade:
     canonical_scale: float = 0.6
     cell_px: int = 6
     n_cells: int = 4
+    feature_kind: str = "hog"
+
+    def __post_init__(self):
+        if self.feature_kind not in FEATURES:
+            raise ValueError(f"cascade feature_kind: expected one of {sorted(FEATURES)}, got {self.feature_kind!r}")
+
+    def feature_image(self, canonical):
+        """The per-image feature source (:class:`d3dmm.hog.HogImage` or ``PatchImage``)."""
+        return FEATURES[self.feature_kind](canonical)
 
     def frame(self, pose):
         """The canonical frame set by an (initial) pose."""
@@ -113,7 +124,7 @@ class Cascade:
         """
         constants = constants or self.prepare(model)
         frame = self.frame(pose)
-        hog = HogImage(frame.warp(image))
+        hog = self.feature_image(frame.warp(image))
         lm_c = frame.to_canonical(initial_landmarks)
         params = np.empty((len(self.stages) + 1, self.n_shape + 6))
         params[0] = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])

@@ -139,6 +139,8 @@ class CascadeConfig:
     min_improvement: float = 0.01
     held_out_fraction: float = 0.2  # identities that choose lambda and stop the cascade
     lambdas: list = field(default_factory=lambda: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0])
+    features: str = "hog"  # "hog", or "patches" (raw intensity cells) for comparison
+    updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
     detector_stages: int = 4
     detector_perturbations: int = 4
     seed: int = 0
@@ -150,6 +152,9 @@ class CascadeConfig:
             raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
         if not self.lambdas or any(v <= 0 for v in self.lambdas):
             raise ValueError(f"{where} lambdas: expected positive values, got {self.lambdas}")
+        for key, allowed in (("features", ("hog", "patches")), ("updater", ("ridge", "fixed"))):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{where} {key}: expected one of {', '.join(allowed)}, got {getattr(self, key)!r}")
 
 
 @dataclass

@@ -211,7 +211,8 @@ class Fitter:
                     detector={"stages": len(d.stages), "size": d.size, "margin": d.margin, "cell_px": d.cell_px,
                               "n_cells": d.n_cells},
                     cascade={"stages": len(c.stages), "n_shape": c.n_shape, "size": c.size,
-                             "canonical_scale": c.canonical_scale, "cell_px": c.cell_px, "n_cells": c.n_cells})
+                             "canonical_scale": c.canonical_scale, "cell_px": c.cell_px, "n_cells": c.n_cells,
+                             "feature_kind": c.feature_kind})
         arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
         save_npz(path, arrays)
 
@@ -231,11 +232,13 @@ class Fitter:
              for t in range(dm["stages"])],
             dm["size"], dm["margin"], dm["cell_px"], dm["n_cells"],
         )
+        if cm.get("feature_kind", "hog") not in ("hog", "patches"):
+            raise ValueError(f"{path}: cascade feature_kind {cm['feature_kind']!r} is not one this d3dmm knows (hog, patches)")
         cascade = Cascade(
             cm["n_shape"], r.get("cascade/landmarks", kind="iu", shape=(None,)),
             [(r.get(f"cascade/w{t}", kind="f", finite=True).astype(np.float32), r.get(f"cascade/b{t}", kind="f", finite=True))
              for t in range(cm["stages"])],
-            cm["size"], cm["canonical_scale"], cm["cell_px"], cm["n_cells"],
+            cm["size"], cm["canonical_scale"], cm["cell_px"], cm["n_cells"], cm.get("feature_kind", "hog"),
         )
         return cls(model, detector, cascade, meta)
 

@@ -61,12 +61,16 @@ class HogImage:
     """
 
     def __init__(self, gray):
-        channels = orientation_channels(gray)
+        self._set_channels(orientation_channels(gray))
+
+    def _set_channels(self, channels):
         h, w = channels.shape[:2]
         self.shape = (h, w)
         # float64 sums: float32 would lose the small cells' precision in the large totals.
         self.integral = cv2.integral(channels, sdepth=cv2.CV_64F)
-        self._rows = self.integral.reshape(-1, N_BINS)  # one row per integral pixel, for np.take
+        if self.integral.ndim == 2:
+            self.integral = self.integral[..., None]
+        self._rows = self.integral.reshape(-1, self.integral.shape[2])  # one row per integral pixel, for np.take
 
     def cells(self, points, cell_px, n_cells):
         """Mean orientation histograms of the ``n_cells x n_cells`` cells centred on each point.
@@ -79,7 +83,7 @@ class HogImage:
 
         Returns
         -------
-        (L, n_cells, n_cells, 9) float
+        (L, n_cells, n_cells, channels) float
             Cells outside the image count only their pixels inside it (empty cells are 0).
         """
         points = np.asarray(points, dtype=float)
@@ -102,3 +106,28 @@ class HogImage:
         d = d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
         d = np.minimum(d, 0.2)
         return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
+
+
+class PatchImage(HogImage):
+    """Raw intensity patches instead of HOG: the mean grey level of each cell round a point.
+
+    The same cells as :class:`HogImage` (an integral image of the grey levels), so the
+    two feature kinds sample the same support and differ only in what a cell holds.
+
+    Parameters
+    ----------
+    gray : (H, W) float
+    """
+
+    def __init__(self, gray):
+        self._set_channels(np.asarray(gray, dtype=np.float32))
+
+    def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
+        """Patches ``(L, n_cells^2)``: cell means, each patch's mean removed and L2 normalised
+        (invariant to the brightness and contrast of the lighting)."""
+        d = self.cells(points, cell_px, n_cells).reshape(len(points), -1)
+        d = d - d.mean(axis=1, keepdims=True)
+        return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
+
+
+FEATURES = {"hog": HogImage, "patches": PatchImage}

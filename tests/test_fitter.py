@@ -147,3 +147,37 @@ def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
     assert path.stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(first.cascade.stages[0][0], again.cascade.stages[0][0])
     assert again.meta["default_fitter"]["targets"] == "synthetic ground truth"
+
+
+def test_patch_cells_are_mean_grey_levels():
+    from d3dmm.hog import PatchImage
+
+    gray = np.random.default_rng(4).random((60, 70)).astype(np.float32)
+    cells = PatchImage(gray).cells(np.array([[30.2, 25.2]]), 6, 4)[0, ..., 0]
+    # The 4 x 4 cells of 6 px round (30.2, 25.2): columns 19-42, rows 14-37.
+    expected = gray[14:38, 19:43].reshape(4, 6, 4, 6).mean(axis=(1, 3))
+    np.testing.assert_allclose(cells, expected, atol=1e-5)
+    d = PatchImage(gray).descriptors(np.array([[30.0, 25.0]]))
+    assert d.shape == (1, 16) and abs(d.mean()) < 1e-6 and abs(np.linalg.norm(d) - 1) < 1e-6
+
+
+def test_patches_and_the_fixed_updater_train_save_and_load(trained, small_model, tmp_path):
+    _, _, test = trained
+    samples, targets = load_training_set(_data(tmp_path / "train", small_model, 16, 5), progress=False)
+    config = CascadeConfig(stages=3, augmentations=3, detector_stages=2, detector_perturbations=2,
+                           features="patches", updater="fixed", min_improvement=-1.0)
+    fixed, report = train_fitter(small_model, samples, targets, config, progress=False)
+    c = fixed.cascade
+    assert c.feature_kind == "patches" and len(c.stages) == 3
+    # One regressor, applied at every stage.
+    assert all(np.array_equal(w, c.stages[0][0]) for w, _ in c.stages)
+    n = len(c.landmarks)
+    assert c.stages[0][0].shape[0] == n * 16 + 2 * n  # 4 x 4 mean grey levels and the landmark residual
+    fixed.save(tmp_path / "f.npz")
+    again = Fitter.load(tmp_path / "f.npz")
+    assert again.cascade.feature_kind == "patches"
+    s = load_sample(sorted((test / "samples").glob("*.npz"))[0])
+    a, b = fixed.fit(s.image, landmarks=s.landmarks), again.fit(s.image, landmarks=s.landmarks)
+    np.testing.assert_allclose(a.alpha, b.alpha, atol=1e-6)
+    errors = [e["held_out"] for e in report["cascade_stage_errors"]]
+    assert errors[1] < errors[0]  # the first application helps held-out faces

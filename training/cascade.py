@@ -6,7 +6,6 @@ import numpy as np
 from tqdm import tqdm
 
 from d3dmm.cascade import Cascade, to_canonical_pose
-from d3dmm.hog import HogImage
 
 from .ridge import fit_stage, group_split
 
@@ -31,10 +30,17 @@ class CascadeTrainer:
     seed : int
     size, canonical_scale, cell_px, n_cells
         The canonical frame and HOG cells (see :class:`d3dmm.cascade.Cascade`).
+    features : {"hog", "patches"}
+        HOG (default) or raw intensity patches at the projected landmarks.
+    updater : {"ridge", "fixed"}
+        An independent ridge per stage (default), or, for comparison, the first stage's
+        regressor applied at every stage (the classic Active Appearance Model update);
+        either stops when a stage helps held-out faces by less than ``min_improvement``.
     """
 
     def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
-                 held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4, progress=False):
+                 held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4,
+                 features="hog", updater="ridge", progress=False):
         self.n_stages = n_stages
         self.n_shape = n_shape
         self.lambdas = lambdas
@@ -45,6 +51,8 @@ class CascadeTrainer:
         self.canonical_scale = canonical_scale
         self.cell_px = cell_px
         self.n_cells = n_cells
+        self.features = features
+        self.updater = updater
         self.progress = progress
 
     def fit(self, model, grays, starts, targets, initial_landmarks, groups):
@@ -70,9 +78,12 @@ class CascadeTrainer:
             error, each parameter divided by its spread at the start, on training and
             held-out identities) and ``lambdas_``.
         """
+        if self.updater not in ("ridge", "fixed"):
+            raise ValueError(f"cascade updater: expected 'ridge' or 'fixed', got {self.updater!r}")
         rng = np.random.default_rng(self.seed)
         k = min(self.n_shape, model.n_components)
-        cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale, self.cell_px, self.n_cells)
+        cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale, self.cell_px, self.n_cells,
+                          self.features)
         constants = cascade.prepare(model)
         canon, lms, current, goal = [], [], [], []
         for gray, (a0, p0), (a1, p1), lm in zip(grays, starts, targets, initial_landmarks):
@@ -88,10 +99,13 @@ class CascadeTrainer:
         chosen = []
         stages = range(self.n_stages)
         for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
-            x = np.array([cascade.features(HogImage(c), constants, p, lm) for c, p, lm in zip(canon, current, lms)],
+            x = np.array([cascade.features(cascade.feature_image(c), constants, p, lm) for c, p, lm in zip(canon, current, lms)],
                          dtype=np.float32)
             y = goal - current
-            w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed)
+            if self.updater == "fixed" and cascade.stages:
+                (w, b), lam = cascade.stages[0], chosen[0]
+            else:
+                w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed)
             updated = current + x @ w + b
             stage_errors = self._errors(updated, goal, scale, train, held)
             if stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:

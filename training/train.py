@@ -105,7 +105,7 @@ def train_fitter(model, samples, targets, config=None, progress=True):
     t2 = time.perf_counter()
     k = min(c.shape_components, model.n_components)
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
-                             progress=progress)
+                             features=c.features, updater=c.updater, progress=progress)
     trainer.fit(
         model,
         [samples[i].image for i, _, _ in starts],
