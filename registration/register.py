@@ -2,10 +2,12 @@
 
 1. Lift the 2D landmarks to 3D through the depth image (a landmark in a hole is dropped).
 2. Similarity-align the model's landmarks to them, then a prior-regularised 3DMM fit to
-   the landmarks; optionally a few 3DMM fits to closest scan points.
+   the landmarks; then fits to the closest scan points, point-to-plane and with the
+   landmarks kept in (the scan fixes the surface, the landmarks the placement along it).
 3. Optimal-step non-rigid ICP from that template, stiffness and landmark weight
    decreasing; matches are closest valid scan points, rejected when too far, when the
-   normals disagree, or on the scan's border.
+   normals disagree, or on the scan's border. The steps' conjugate gradients are
+   preconditioned by a cached factor per template and stiffness (see ``nicp``).
 4. With the prior (the paper's contribution), every iteration fits the 3DMM to the
    accepted matches, and each vertex without one takes its target from that fit, so
    holes are filled by the model's prior rather than by stiffness alone.
