@@ -109,19 +109,22 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0):
         w, b = ridge_fit(x[tr], y[tr], lam)
         return w, b, lam, errors
     xc = x - mx
-    sel = tr
+    xt = xc[tr]
+    k_tr = (xt @ xt.T).astype(np.float64)
+    sel = np.arange(len(tr))  # positions within the training rows
     if len(tr) > max_select:
-        sel = np.sort(np.random.default_rng(seed).choice(tr, max_select, replace=False))
-    k_sel = (xc[sel] @ xc[sel].T).astype(np.float64)
-    k_held = (xc[ho] @ xc[sel].T).astype(np.float64)
+        sel = np.sort(np.random.default_rng(seed).choice(len(tr), max_select, replace=False))
+    k_sel = k_tr[np.ix_(sel, sel)]  # the selection rows' Gram matrix is a block of the training one
+    k_held = (xc[ho] @ xt[sel].T).astype(np.float64)
     errors = []
+    y_sel = y[tr][sel]
     for lam in lambdas:
-        a = cho_solve(cho_factor(k_sel + lam * np.eye(len(sel)), lower=True, check_finite=False), y[sel] - my,
+        a = cho_solve(cho_factor(k_sel + lam * np.eye(len(sel)), lower=True, check_finite=False), y_sel - my,
                       check_finite=False)
         errors.append(float(np.mean(((y[ho] - (k_held @ a + my)) / scale) ** 2)))
     lam = float(lambdas[int(np.argmin(errors))])
-    k_tr = (xc[tr] @ xc[tr].T).astype(np.float64)
     a = cho_solve(cho_factor(k_tr + lam * np.eye(len(tr)), lower=True, check_finite=False), y[tr] - my,
                   check_finite=False)
-    w = (xc[tr].T.astype(np.float64) @ a)
+    # In single precision, like the Gram matrix: w sums the rows, it needs no more digits.
+    w = (xt.T @ a.astype(np.float32)).astype(np.float64)
     return w, my - mx.astype(np.float64) @ w, lam, errors
