@@ -70,9 +70,9 @@ class Cascade:
         if self.feature_kind not in FEATURES:
             raise ValueError(f"cascade feature_kind: expected one of {sorted(FEATURES)}, got {self.feature_kind!r}")
 
-    def feature_image(self, canonical):
+    def feature_image(self, canonical, compact=False):
         """The per-image feature source (:class:`d3dmm.hog.HogImage` or ``PatchImage``)."""
-        return FEATURES[self.feature_kind](canonical)
+        return FEATURES[self.feature_kind](canonical, compact)
 
     def frame(self, pose):
         """The canonical frame set by an (initial) pose."""

@@ -58,16 +58,21 @@ class HogImage:
     Parameters
     ----------
     gray : (H, W) float
+    compact : bool
+        Keep the integral image in single precision (half the memory).
     """
 
-    def __init__(self, gray):
-        self._set_channels(orientation_channels(gray))
+    def __init__(self, gray, compact=False):
+        self._set_channels(orientation_channels(gray), compact)
 
-    def _set_channels(self, channels):
+    def _set_channels(self, channels, compact=False):
         h, w = channels.shape[:2]
         self.shape = (h, w)
-        # float64 sums: float32 would lose the small cells' precision in the large totals.
+        # float64 sums: float32 loses about 1e-4 of a small cell in the large totals, which
+        # only ``compact`` accepts (a trainer keeping thousands of images across stages).
         self.integral = cv2.integral(channels, sdepth=cv2.CV_64F)
+        if compact:
+            self.integral = self.integral.astype(np.float32)
         if self.integral.ndim == 2:
             self.integral = self.integral[..., None]
         self._rows = self.integral.reshape(-1, self.integral.shape[2])  # one row per integral pixel, for np.take
@@ -119,8 +124,8 @@ class PatchImage(HogImage):
     gray : (H, W) float
     """
 
-    def __init__(self, gray):
-        self._set_channels(np.asarray(gray, dtype=np.float32))
+    def __init__(self, gray, compact=False):
+        self._set_channels(np.asarray(gray, dtype=np.float32), compact)
 
     def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
         """Patches ``(L, n_cells^2)``: cell means, each patch's mean removed and L2 normalised

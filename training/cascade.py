@@ -85,10 +85,12 @@ class CascadeTrainer:
         cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale, self.cell_px, self.n_cells,
                           self.features)
         constants = cascade.prepare(model)
-        canon, lms, current, goal = [], [], [], []
+        # A sample's canonical image is the same at every stage: bin its gradients once
+        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
+        sources, lms, current, goal = [], [], [], []
         for gray, (a0, p0), (a1, p1), lm in zip(grays, starts, targets, initial_landmarks):
             frame = cascade.frame(p0)
-            canon.append(frame.warp(gray))
+            sources.append(cascade.feature_image(frame.warp(gray), compact=True))
             lms.append(frame.to_canonical(np.asarray(lm)[cascade.landmarks]))
             current.append(np.concatenate([_pad(a0, k), to_canonical_pose(p0, frame).vector]))
             goal.append(np.concatenate([_pad(a1, k), to_canonical_pose(p1, frame).vector]))
@@ -99,7 +101,7 @@ class CascadeTrainer:
         chosen = []
         stages = range(self.n_stages)
         for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
-            x = np.array([cascade.features(cascade.feature_image(c), constants, p, lm) for c, p, lm in zip(canon, current, lms)],
+            x = np.array([cascade.features(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
                          dtype=np.float32)
             y = goal - current
             if self.updater == "fixed" and cascade.stages:
