@@ -136,14 +136,3 @@ class Cascade:
     def to_image(self, params, frame):
         """Canonical parameters ``(n_shape + 6,)`` as ``(alpha_std, WeakPerspectivePose)`` in image pixels."""
         return params[: self.n_shape].copy(), to_image_pose(WeakPerspectivePose.from_vector(params[self.n_shape :]), frame)
-
-    def run(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
-        """Apply the stages (arguments as :meth:`run_params`).
-
-        Returns
-        -------
-        list of ((n_shape,) float, WeakPerspectivePose)
-            The start, then the estimate after each stage, in image pixels.
-        """
-        params, frame = self.run_params(model, image, alpha_std, pose, initial_landmarks, constants)
-        return [self.to_image(p, frame) for p in params]

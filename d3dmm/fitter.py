@@ -232,14 +232,13 @@ class Fitter:
              for t in range(dm["stages"])],
             dm["size"], dm["margin"], dm["cell_px"], dm["n_cells"],
         )
-        if cm.get("feature_kind", "hog") not in ("hog", "patches"):
-            raise ValueError(f"{path}: cascade feature_kind {cm['feature_kind']!r} is not one this d3dmm knows (hog, patches)")
-        cascade = Cascade(
-            cm["n_shape"], r.get("cascade/landmarks", kind="iu", shape=(None,)),
-            [(r.get(f"cascade/w{t}", kind="f", finite=True).astype(np.float32), r.get(f"cascade/b{t}", kind="f", finite=True))
-             for t in range(cm["stages"])],
-            cm["size"], cm["canonical_scale"], cm["cell_px"], cm["n_cells"], cm.get("feature_kind", "hog"),
-        )
+        stages = [(r.get(f"cascade/w{t}", kind="f", finite=True).astype(np.float32),
+                   r.get(f"cascade/b{t}", kind="f", finite=True)) for t in range(cm["stages"])]
+        try:
+            cascade = Cascade(cm["n_shape"], r.get("cascade/landmarks", kind="iu", shape=(None,)), stages, cm["size"],
+                              cm["canonical_scale"], cm["cell_px"], cm["n_cells"], cm.get("feature_kind", "hog"))
+        except ValueError as exc:  # e.g. a feature kind this version does not know
+            raise ValueError(f"{path}: {exc}") from None
         return cls(model, detector, cascade, meta)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .metrics import fitted_depth, region_masks, rmse
 from .rigid import rigid_icp
@@ -77,6 +78,7 @@ class SampleScorer:
         if self.complete is not None:
             self.face_c = masks["face"] & np.isfinite(self.complete)
             self.comp_c = masks["facial_component"] & np.isfinite(self.complete)
+        self._rigid_target = None  # scan points and their tree, made on the first rigid score
 
     def score_rigid(self, fitted_vertices):
         """:meth:`score` after moving the fit rigidly onto the scan.
@@ -100,14 +102,17 @@ class SampleScorer:
             shift = np.median(face_vertices[on_face, 2] - self.scan[rows[on_face], cols[on_face]])
             fitted_vertices = fitted_vertices - [0.0, 0.0, shift]
             face_vertices = face_vertices - [0.0, 0.0, shift]
-        # Every other scan row and column and every third face vertex: ample for six
-        # degrees of freedom, and 20-30 times faster than all of them.
-        sparse = np.zeros_like(self.face)
-        sparse[::2, ::2] = True
-        target = self.sample.points[self.face & sparse]
-        source = face_vertices[::3]
+        if self._rigid_target is None:
+            # Every other scan row and column and every third face vertex: ample for six
+            # degrees of freedom, and 20-30 times faster than all of them. Built once for
+            # all the fits of this sample.
+            sparse = np.zeros_like(self.face)
+            sparse[::2, ::2] = True
+            target = self.sample.points[self.face & sparse]
+            self._rigid_target = (target, cKDTree(target))
+        target, tree = self._rigid_target
         # 10 iterations: the RMSE after them is within 0.05 mm of that after 60.
-        rotation, translation = rigid_icp(source, target, iterations=10)
+        rotation, translation = rigid_icp(face_vertices[::3], target, iterations=10, tree=tree)
         return self.score(fitted_vertices @ rotation.T + translation)
 
     def fitted(self, fitted_vertices):

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 
-def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4):
+def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4, tree=None):
     """The rigid motion moving ``source`` points onto the surface sampled by ``target``.
 
     Point-to-point ICP with trimming: each iteration matches every source point to its
@@ -28,6 +28,8 @@ def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4):
     trim : float in (0, 1]
     tolerance_mm : float
         Stop when the motion of an iteration moves no point more than this.
+    tree : scipy.spatial.cKDTree, optional
+        A tree of ``target`` already built (a target aligned to many times).
 
     Returns
     -------
@@ -41,7 +43,7 @@ def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4):
         raise ValueError(f"rigid_icp: need at least 3 source and target points, got {len(source)} and {len(target)}")
     if not 0 < trim <= 1:
         raise ValueError(f"rigid_icp trim: expected a fraction in (0, 1], got {trim}")
-    tree = cKDTree(target)
+    tree = cKDTree(target) if tree is None else tree
     rotation, translation = np.eye(3), np.zeros(3)
     keep = max(3, int(round(trim * len(source))))
     for _ in range(iterations):

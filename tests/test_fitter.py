@@ -83,6 +83,11 @@ def test_save_load_round_trip(trained, tmp_path):
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(ValueError, match="fitter format version 99"):
         Fitter.load(tmp_path / "bad.npz")
+    meta["format_version"], meta["cascade"]["feature_kind"] = 1, "sift"
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "kind.npz", **arrays)
+    with pytest.raises(ValueError, match=r"kind\.npz: cascade feature_kind: expected one of \['hog', 'patches'\], got 'sift'"):
+        Fitter.load(tmp_path / "kind.npz")
 
 
 def test_result_outputs(trained):

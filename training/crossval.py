@@ -51,8 +51,13 @@ def identity_folds(identities, n_folds, seed):
     return np.array([fold_of[i] for i in identities])
 
 
+def _posed(model, sample, alpha, pose):
+    """A fit's vertices ``(n, 3)`` in the sample's camera frame, mm."""
+    return pose.to_camera(model.instance(alpha), sample.pixels_per_mm)
+
+
 def _score(model, scorer, alpha, pose):
-    return scorer.score(pose.to_camera(model.instance(alpha), scorer.sample.pixels_per_mm))
+    return scorer.score(_posed(model, scorer.sample, alpha, pose))
 
 
 def _pose_errors(pose, truth):
@@ -173,7 +178,7 @@ def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, 
     row = {"identity": sample.identity, "ours_seconds": seconds}
     scorer = SampleScorer(model, sample)
     for name, (alpha, pose) in fits.items():
-        vertices = pose.to_camera(model.instance(alpha), sample.pixels_per_mm)
+        vertices = _posed(model, sample, alpha, pose)
         e, rigid = scorer.score(vertices), scorer.score_rigid(vertices)
         row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
                      "facial_component_complete": e.facial_component_complete, "coverage": e.coverage,

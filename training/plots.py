@@ -11,7 +11,7 @@ from d3dmm.pose import WeakPerspectivePose
 from d3dmm.protocol import SampleScorer
 from d3dmm.sample import load_sample
 
-from .crossval import METHODS, REGIONS
+from .crossval import METHODS, REGIONS, _posed
 
 LABELS = {"ours": "ours (cascade)", "landmark": "landmark-based linear", "eos": "eos-py",
           "mean_shape": "mean shape", "targets": "registration targets"}
@@ -120,7 +120,7 @@ def sample_figure(model, rows, folds_dir, path, n=3):
         depths, errors = [], []
         for m in ("landmark", "ours"):
             alpha, pose = _fit_of(folds_dir, by_fold, r, m)
-            depth, offset, _ = scorer.fitted(pose.to_camera(model.instance(alpha), s.pixels_per_mm))
+            depth, offset, _ = scorer.fitted(_posed(model, s, alpha, pose))
             depths.append(np.where(scorer.face, depth - offset, np.nan))
             errors.append(np.abs(depths[-1] - scan))
         ys, xs = np.nonzero(scorer.face)

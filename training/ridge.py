@@ -102,12 +102,12 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0):
     x = np.asarray(x, dtype=np.float32)
     y = np.asarray(y, dtype=np.float64)
     tr, ho = np.flatnonzero(train), np.flatnonzero(held_out)
-    mx = x[tr].mean(axis=0)
-    my = y[tr].mean(axis=0)
     if len(tr) >= x.shape[1]:
         lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale)
         w, b = ridge_fit(x[tr], y[tr], lam)
         return w, b, lam, errors
+    mx = x[tr].mean(axis=0)
+    my = y[tr].mean(axis=0)
     xc = x - mx
     xt = xc[tr]
     k_tr = (xt @ xt.T).astype(np.float64)
