@@ -63,6 +63,10 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     # A rigid alignment removes the fitted methods' pose errors, so it lowers their RMSE.
     for m in ("ours", "landmark", "mean_shape"):
         assert summary[m]["face_rigid"] < 0.95 * summary[m]["face"]
+    # The error split: the true shape under each fitted pose beats the fitted shape there.
+    for m in ("ours", "landmark", "mean_shape"):
+        assert summary[m]["face_true_shape"] < summary[m]["face"]
+    assert "| ours | " in (out / "report.md").read_text().split("the error split")[1]
     for name in ("ced_face.png", "ced_facial_component.png", "samples.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"]({name})" in (out / "report.md").read_text()

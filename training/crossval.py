@@ -185,6 +185,11 @@ def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, 
                      "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component}
         if truth is not None:
             row[name].update(_pose_errors(pose, truth))
+        if truth is not None and sample.alpha is not None:
+            # Where the error comes from: the fitted shape under the true pose, and the
+            # true shape under the fitted pose (synthetic data only).
+            row[name]["face_true_pose"] = _score(model, scorer, alpha, truth).face
+            row[name]["face_true_shape"] = _score(model, scorer, sample.alpha, pose).face
     return row
 
 
@@ -245,7 +250,8 @@ def summarise(rows, bootstrap=1000, seed=0):
     methods = [m for m in METHODS if m in rows[0]]
     for m in methods:
         summary[m] = {r: float(np.mean([row[m][r] for row in rows])) for r in REGIONS}
-        for key in ("face_rigid", "facial_component_rigid", "yaw_deg", "pitch_deg", "roll_deg", "scale_rel"):
+        for key in ("face_rigid", "facial_component_rigid", "yaw_deg", "pitch_deg", "roll_deg", "scale_rel",
+                    "face_true_pose", "face_true_shape"):
             if key in rows[0][m]:
                 summary[m][key] = float(np.mean([row[m][key] for row in rows]))
     for m in methods:
@@ -274,6 +280,12 @@ def report_markdown(summary, title, figures=()):
         lines += ["", "After a rigid ICP alignment of each fit to the scan (no scale), which isolates the shape:", "",
                   "| method | facial component | full face |", "|---|---|---|"]
         lines += [f"| {m} | {summary[m]['facial_component_rigid']:.3f} | {summary[m]['face_rigid']:.3f} |"
+                  for m in METHODS if m in summary]
+    if all("face_true_pose" in summary[m] for m in METHODS if m in summary):
+        lines += ["", "Full face, the error split (synthetic ground truth): each method's shape under the "
+                  "true pose, and the true shape under each method's pose.", "",
+                  "| method | its shape, true pose | true shape, its pose |", "|---|---|---|"]
+        lines += [f"| {m} | {summary[m]['face_true_pose']:.3f} | {summary[m]['face_true_shape']:.3f} |"
                   for m in METHODS if m in summary]
     for f in figures:
         lines += ["", f"![{Path(f).stem}]({Path(f).name})"]
