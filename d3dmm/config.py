@@ -141,6 +141,7 @@ class CascadeConfig:
     lambdas: list = field(default_factory=lambda: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0])
     features: str = "hog"  # "hog", or "patches" (raw intensity cells) for comparison
     updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
+    per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
     detector_stages: int = 4
     detector_perturbations: int = 4
     seed: int = 0

@@ -44,11 +44,16 @@ def test_ridge_dual_equals_primal():
     np.testing.assert_allclose(w2[:, 0], np.arange(10.0), atol=1e-6)
 
 
-def test_every_stage_lowers_held_out_error(trained):
-    _, report, _ = trained
-    errors = [e["held_out"] for e in report["cascade_stage_errors"]]
+def test_every_stage_lowers_held_out_error_of_what_it_updates(trained):
+    fitter, report, _ = trained
+    errors = [np.array(e["held_out_per_parameter"]) for e in report["cascade_stage_errors"]]
     assert len(errors) >= 2, "the cascade kept no stage"
-    assert all(b <= 0.99 * a for a, b in zip(errors, errors[1:]))
+    for (w, b), before, after in zip(fitter.cascade.stages, errors, errors[1:]):
+        updated = np.any(w != 0, axis=0) | (b != 0)
+        assert updated.any()
+        assert np.all(after[updated] < 0.99 * before[updated])
+        np.testing.assert_allclose(after[~updated], before[~updated], rtol=1e-12)
+    assert report["cascade_stage_errors"][1]["held_out"] <= 0.99 * report["cascade_stage_errors"][0]["held_out"]
     det = [e["held_out_px"] for e in report["detector_stage_errors"]]
     assert det[-1] < 0.7 * det[0]
 
@@ -137,6 +142,25 @@ def test_fit_stage_matches_ridge_on_all_training_rows():
     np.testing.assert_allclose(w, w_ref, atol=1e-4)  # float32 Gram matrix
     np.testing.assert_allclose(b, b_ref, atol=1e-4)
     assert len(errors) == 2 and lam == [0.1, 10.0][int(np.argmin(errors))]
+
+
+@pytest.mark.parametrize("n, d", [(160, 200), (300, 20)])  # the dual and the primal case
+def test_fit_stage_chooses_lambda_per_target(n, d):
+    # Column 0 is a clean linear signal (small lambda wins); column 1 is pure noise,
+    # which only a large lambda keeps from being fitted.
+    from training.ridge import fit_stage
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(n, d))
+    y = np.column_stack([x[:, :5] @ rng.normal(size=5), rng.normal(size=n)])
+    train = np.arange(n) < int(0.75 * n)
+    lambdas = [0.1, 1e4]
+    w, b, lam, _ = fit_stage(x, y, train, ~train, lambdas, np.ones(2), per_target=True)
+    np.testing.assert_array_equal(lam, [0.1, 1e4])
+    for col in range(2):
+        w_ref, b_ref = ridge_fit(x[train], y[train][:, [col]], lam[col])
+        np.testing.assert_allclose(w[:, col], w_ref[:, 0], atol=1e-4)
+        np.testing.assert_allclose(b[col], b_ref[0], atol=1e-4)
 
 
 def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):

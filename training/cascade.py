@@ -36,11 +36,16 @@ class CascadeTrainer:
         An independent ridge per stage (default), or, for comparison, the first stage's
         regressor applied at every stage (the classic Active Appearance Model update);
         either stops when a stage helps held-out faces by less than ``min_improvement``.
+    per_parameter : bool
+        Each stage chooses lambda per parameter (see :func:`training.ridge.fit_stage`)
+        and updates only the parameters whose held-out error it lowers by at least
+        ``min_improvement``; the cascade stops when it lowers none. Else one lambda per
+        stage, and the cascade stops when the mean held-out error falls by less.
     """
 
     def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
                  held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4,
-                 features="hog", updater="ridge", progress=False):
+                 features="hog", updater="ridge", per_parameter=True, progress=False):
         self.n_stages = n_stages
         self.n_shape = n_shape
         self.lambdas = lambdas
@@ -53,6 +58,7 @@ class CascadeTrainer:
         self.n_cells = n_cells
         self.features = features
         self.updater = updater
+        self.per_parameter = per_parameter
         self.progress = progress
 
     def fit(self, model, grays, starts, targets, initial_landmarks, groups):
@@ -76,7 +82,7 @@ class CascadeTrainer:
         self
             With ``cascade_``, ``stage_errors_`` (the start first: mean squared parameter
             error, each parameter divided by its spread at the start, on training and
-            held-out identities) and ``lambdas_``.
+            held-out identities, and per parameter on held-out ones) and ``lambdas_``.
         """
         if self.updater not in ("ridge", "fixed"):
             raise ValueError(f"cascade updater: expected 'ridge' or 'fixed', got {self.updater!r}")
@@ -104,27 +110,44 @@ class CascadeTrainer:
             x = np.array([cascade.features(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
                          dtype=np.float32)
             y = goal - current
-            if self.updater == "fixed" and cascade.stages:
+            reused = self.updater == "fixed" and bool(cascade.stages)
+            if reused:
                 (w, b), lam = cascade.stages[0], chosen[0]
             else:
-                w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed)
+                w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed,
+                                         per_target=self.per_parameter)
             updated = current + x @ w + b
+            per_parameter = self.per_parameter and not reused  # a reused regressor stays as it was
+            if per_parameter:
+                # A stage updates only the parameters it helps on held-out faces: the pose
+                # keeps improving for stages after the shape coefficients have stopped.
+                before = self._column_errors(current, goal, scale, held)
+                keep = self._column_errors(updated, goal, scale, held) < (1 - self.min_improvement) * before
+                if not keep.any():
+                    break
+                w, b = np.where(keep, w, 0.0), np.where(keep, b, 0.0)
+                updated = current + x @ w + b
             stage_errors = self._errors(updated, goal, scale, train, held)
-            if stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:
+            if not per_parameter and stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:
                 break  # this stage would not help faces it has not seen
             cascade.stages.append((w.astype(np.float32), b))
             current = updated
             errors.append(stage_errors)
-            chosen.append(lam)
+            chosen.append(np.asarray(lam).tolist())
         self.cascade_ = cascade
         self.stage_errors_ = errors
         self.lambdas_ = chosen
         return self
 
     @staticmethod
+    def _column_errors(current, goal, scale, rows):
+        return (((goal - current)[rows] / scale) ** 2).mean(axis=0)
+
+    @staticmethod
     def _errors(current, goal, scale, train, held):
         r = ((goal - current) / scale) ** 2
-        return {"train": float(r[train].mean()), "held_out": float(r[held].mean())}
+        return {"train": float(r[train].mean()), "held_out": float(r[held].mean()),
+                "held_out_per_parameter": r[held].mean(axis=0).tolist()}
 
 
 def _pad(alpha, k):

@@ -62,20 +62,24 @@ def group_split(groups, held_out_fraction, rng):
     return ~mask, mask
 
 
-def select_lambda(x, y, train, held_out, lambdas, scale):
+def select_lambda(x, y, train, held_out, lambdas, scale, per_target=False):
     """The lambda with the lowest held-out error, and every lambda's error.
 
     The error is the mean squared residual with each target column divided by ``scale``.
+    With ``per_target``, the lambda is chosen per column: an ``(m,)`` array.
     """
     errors = []
     for lam in lambdas:
         w, b = ridge_fit(x[train], y[train], lam)
         r = (y[held_out] - (x[held_out] @ w + b)) / scale
-        errors.append(float(np.mean(r**2)))
-    return lambdas[int(np.argmin(errors))], errors
+        errors.append(np.mean(r**2, axis=0))
+    errors = np.array(errors)
+    if per_target:
+        return np.asarray(lambdas, dtype=float)[np.argmin(errors, axis=0)], errors.mean(axis=1).tolist()
+    return lambdas[int(np.argmin(errors.mean(axis=1)))], errors.mean(axis=1).tolist()
 
 
-def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0):
+def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, per_target=False):
     """One cascade stage's regression: lambda chosen on held-out rows, fitted on training rows.
 
     In the dual case the Gram matrices are computed once (in float32, the costly
@@ -90,21 +94,31 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0):
     lambdas : sequence of float
     scale : (m,) float
         Target spreads; the error is the mean squared residual in these units.
+    per_target : bool
+        Choose lambda per target column (as scikit-learn's ``RidgeCV(alpha_per_target=True)``):
+        the columns differ in how much the features say about them (a cascade's pose
+        against its shape coefficients), so one lambda for all over- or under-smooths some.
 
     Returns
     -------
     w : (d, m) float
     b : (m,) float
-    lam : float
+    lam : float, or (m,) float with ``per_target``
     errors : list of float
-        Held-out error per lambda (of the fit on the selection rows).
+        Held-out error per lambda (of the fit on the selection rows), averaged over columns.
     """
     x = np.asarray(x, dtype=np.float32)
     y = np.asarray(y, dtype=np.float64)
     tr, ho = np.flatnonzero(train), np.flatnonzero(held_out)
     if len(tr) >= x.shape[1]:
-        lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale)
-        w, b = ridge_fit(x[tr], y[tr], lam)
+        lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale, per_target)
+        if not per_target:
+            w, b = ridge_fit(x[tr], y[tr], lam)
+            return w, b, lam, errors
+        w, b = np.zeros((x.shape[1], y.shape[1])), np.zeros(y.shape[1])
+        for value in np.unique(lam):
+            cols = lam == value
+            w[:, cols], b[cols] = ridge_fit(x[tr], y[tr][:, cols], value)
         return w, b, lam, errors
     mx = x[tr].mean(axis=0)
     my = y[tr].mean(axis=0)
@@ -121,10 +135,17 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0):
     for lam in lambdas:
         a = cho_solve(cho_factor(k_sel + lam * np.eye(len(sel)), lower=True, check_finite=False), y_sel - my,
                       check_finite=False)
-        errors.append(float(np.mean(((y[ho] - (k_held @ a + my)) / scale) ** 2)))
-    lam = float(lambdas[int(np.argmin(errors))])
-    a = cho_solve(cho_factor(k_tr + lam * np.eye(len(tr)), lower=True, check_finite=False), y[tr] - my,
-                  check_finite=False)
+        errors.append(np.mean(((y[ho] - (k_held @ a + my)) / scale) ** 2, axis=0))
+    errors = np.array(errors)  # (lambdas, m)
+    if per_target:
+        lam = np.asarray(lambdas, dtype=float)[np.argmin(errors, axis=0)]
+    else:
+        lam = np.full(y.shape[1], float(lambdas[int(np.argmin(errors.mean(axis=1)))]))
+    a = np.empty((len(tr), y.shape[1]))
+    for value in np.unique(lam):  # one factorisation per distinct lambda
+        cols = lam == value
+        a[:, cols] = cho_solve(cho_factor(k_tr + value * np.eye(len(tr)), lower=True, check_finite=False),
+                               y[tr][:, cols] - my[cols], check_finite=False)
     # In single precision, like the Gram matrix: w sums the rows, it needs no more digits.
     w = (xt.T @ a.astype(np.float32)).astype(np.float64)
-    return w, my - mx.astype(np.float64) @ w, lam, errors
+    return w, my - mx.astype(np.float64) @ w, (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
