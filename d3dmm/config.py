@@ -89,11 +89,11 @@ class RegistrationConfig:
     """``[registration]``: non-rigid ICP with a 3DMM prior (``registration`` package)."""
 
     prior: bool = True  # fill rejected/missing correspondences from a fitted 3DMM (false: plain NICP)
-    prior_components: int = 80  # shape components of the in-loop 3DMM fits
+    prior_components: int = 120  # shape components of the in-loop 3DMM fits (at most the model's)
     landmark_lambda_mm2: float = 9.0  # prior weight of the landmark-only fit (landmark noise variance)
     prior_fit_iterations: int = 1  # Gauss-Newton steps of the in-loop 3DMM fit per NICP step
-    fit_lambda_mm2: float = 1.0  # prior weight of the fits to correspondences
-    initial_fits: int = 1  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
+    fit_lambda_mm2: float = 3.0  # prior weight of the fits to correspondences
+    initial_fits: int = 2  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
     stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.5])  # NICP stiffness per level
     landmark_weight: list = field(default_factory=lambda: [1.5, 0.5, 0.0])  # landmark weight per level
     iterations_per_level: int = 2
@@ -107,7 +107,7 @@ class RegistrationConfig:
     border_px: int = 2  # scan pixels this close to a hole or the outline are border
     point_to_plane: bool = True  # pull vertices onto the scan's tangent plane (no sliding along it)
     fit_point_to_plane: bool = True  # 3DMM fits to the scan count residuals along its normal
-    fit_tangent_weight: float = 0.1  # ... and along the surface times this weight
+    fit_tangent_weight: float = 0.01  # ... and along the surface times this weight
     fit_landmark_weight: float = 10.0  # weight of each lifted landmark in those fits (per scan match: 1)
     target_components: int = 0  # components of the equation-16 target fit (0: all)
     target_lambda_mm2: float = 0.1  # prior weight of the target fit
