@@ -36,11 +36,23 @@ def region_masks(vertices, triangles, regions, shape, pixels_per_mm):
     return out
 
 
-def fitted_depth(vertices, triangles, shape, pixels_per_mm):
+def fitted_depth(vertices, triangles, shape, pixels_per_mm, needed=None):
     """A fitted surface's depth where it covers, and the nearest covered depth elsewhere.
 
     Taking the nearest covered value outside the surface means a surface that is too
     small gains nothing from the pixels it misses.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, mm, camera frame
+    triangles : (m, 3) int
+    shape : (H, W)
+    pixels_per_mm : float
+    needed : (H, W) bool, optional
+        The pixels whose value the caller uses. The nearest-covered search then runs
+        only in the box round them and the covered pixels, which holds every such
+        pixel's nearest covered one, so their values are the same; pixels outside the
+        box are NaN. A face's box is a fifth of the image: a scorer's fill costs a fifth.
 
     Returns
     -------
@@ -52,8 +64,15 @@ def fitted_depth(vertices, triangles, shape, pixels_per_mm):
     depth = r.depth
     if not covered.any():
         raise ValueError("fitted surface: it covers no pixel of the image")
-    _, (rows, cols) = ndimage.distance_transform_edt(~covered, return_indices=True)
-    return depth[rows, cols], covered
+    if needed is None:
+        _, (rows, cols) = ndimage.distance_transform_edt(~covered, return_indices=True)
+        return depth[rows, cols], covered
+    ys, xs = np.nonzero(covered | needed)
+    box = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+    _, (rows, cols) = ndimage.distance_transform_edt(~covered[box], return_indices=True)
+    out = np.full(covered.shape, np.nan)
+    out[box] = depth[box][rows, cols]
+    return out, covered
 
 
 def outline_band(mask, width_px):

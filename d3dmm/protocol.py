@@ -79,6 +79,7 @@ class SampleScorer:
             self.face_c = masks["face"] & np.isfinite(self.complete)
             self.comp_c = masks["facial_component"] & np.isfinite(self.complete)
         self._rigid_target = None  # scan points and their tree, made on the first rigid score
+        self._needed = self.face if self.complete is None else self.face | self.face_c  # every pixel scored
 
     def score_rigid(self, fitted_vertices):
         """:meth:`score` after moving the fit rigidly onto the scan.
@@ -116,8 +117,10 @@ class SampleScorer:
         return self.score(fitted_vertices @ rotation.T + translation)
 
     def fitted(self, fitted_vertices):
-        """The fit's depth image ``(H, W)`` mm (nearest-filled), its removed offset (mm) and coverage mask."""
-        fitted, covered = fitted_depth(fitted_vertices, self.model.triangles, self.shape, self.sample.pixels_per_mm)
+        """The fit's depth image ``(H, W)`` mm (nearest-filled; NaN outside the box round the
+        scored pixels and the fit), its removed offset (mm) and coverage mask."""
+        fitted, covered = fitted_depth(fitted_vertices, self.model.triangles, self.shape, self.sample.pixels_per_mm,
+                                       needed=self._needed)
         return fitted, float(np.median((fitted - self.scan)[self.face])), covered
 
     def score(self, fitted_vertices):

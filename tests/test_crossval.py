@@ -64,7 +64,7 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     for m in ("ours", "landmark", "mean_shape"):
         assert summary[m]["face_rigid"] < 0.95 * summary[m]["face"]
     # The error split: the true shape under each fitted pose beats the fitted shape there.
-    for m in ("ours", "landmark", "mean_shape"):
+    for m in ("ours", "landmark"):
         assert summary[m]["face_true_shape"] < summary[m]["face"]
     assert "| ours | " in (out / "report.md").read_text().split("the error split")[1]
     for name in ("ced_face.png", "ced_facial_component.png", "samples.png"):

@@ -52,6 +52,22 @@ def test_mean_shape_scores_worse_than_truth_and_a_small_face_gains_nothing(small
     assert e_small.coverage < 0.9 and e_small.face > 1.0
 
 
+def test_fill_limited_to_the_scored_pixels_is_the_same_there(small_model):
+    from d3dmm.metrics import fitted_depth
+
+    alpha = small_model.sample_alpha(np.random.default_rng(2))
+    sample, _ = _sample(small_model, alpha)
+    centre = sample.vertices.mean(axis=0)
+    small = centre + 0.7 * (sample.vertices - centre)  # leaves face pixels to fill
+    scorer = SampleScorer(small_model, sample)
+    shape = sample.points.shape[:2]
+    full, covered = fitted_depth(small, small_model.triangles, shape, sample.pixels_per_mm)
+    part, _ = fitted_depth(small, small_model.triangles, shape, sample.pixels_per_mm, needed=scorer.face)
+    assert (scorer.face & ~covered).sum() > 500
+    np.testing.assert_array_equal(part[scorer.face], full[scorer.face])
+    assert np.isnan(part).any()  # outside the box round the face and the fit
+
+
 def test_needs_true_regions(small_model):
     alpha = np.zeros(3)
     sample, _ = _sample(small_model, alpha)

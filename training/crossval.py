@@ -31,6 +31,7 @@ from .train import TrainingImage, train_fitter
 
 METHODS = ("ours", "landmark", "eos", "mean_shape", "targets")
 FIGURE_METHODS = ("ours", "landmark")  # whose fits are kept for the Figure-8 panel
+SPLIT_METHODS = ("ours", "landmark")  # whose error is split into shape and pose (two more renders each)
 REGIONS = ("face", "facial_component")
 
 
@@ -185,7 +186,7 @@ def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, 
                      "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component}
         if truth is not None:
             row[name].update(_pose_errors(pose, truth))
-        if truth is not None and sample.alpha is not None:
+        if truth is not None and sample.alpha is not None and name in SPLIT_METHODS:
             # Where the error comes from: the fitted shape under the true pose, and the
             # true shape under the fitted pose (synthetic data only).
             row[name]["face_true_pose"] = _score(model, scorer, alpha, truth).face
@@ -281,12 +282,14 @@ def report_markdown(summary, title, figures=()):
                   "| method | facial component | full face |", "|---|---|---|"]
         lines += [f"| {m} | {summary[m]['facial_component_rigid']:.3f} | {summary[m]['face_rigid']:.3f} |"
                   for m in METHODS if m in summary]
-    if all("face_true_pose" in summary[m] for m in METHODS if m in summary):
+    split = [m for m in METHODS if m in summary and "face_true_pose" in summary[m]]
+    if split:
         lines += ["", "Full face, the error split (synthetic ground truth): each method's shape under the "
-                  "true pose, and the true shape under each method's pose.", "",
+                  "true pose, and the true shape under each method's pose. The two do not add up: a fit's "
+                  "shape and pose are estimated together and make up for each other, so a fitted shape "
+                  "under the true pose can be worse than the mean shape.", "",
                   "| method | its shape, true pose | true shape, its pose |", "|---|---|---|"]
-        lines += [f"| {m} | {summary[m]['face_true_pose']:.3f} | {summary[m]['face_true_shape']:.3f} |"
-                  for m in METHODS if m in summary]
+        lines += [f"| {m} | {summary[m]['face_true_pose']:.3f} | {summary[m]['face_true_shape']:.3f} |" for m in split]
     for f in figures:
         lines += ["", f"![{Path(f).stem}]({Path(f).name})"]
     return "\n".join(lines) + "\n"
