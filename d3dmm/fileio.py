@@ -64,20 +64,23 @@ def write_text(path, text):
 
 
 class NpzReader:
-    """Checked access to the fields of one ``.npz`` file, read fully on open.
+    """Checked access to the fields of one ``.npz`` file, read on open.
 
     Parameters
     ----------
     path : str or Path
+    fields : iterable of str, optional
+        Read only these (those present); the others are never decompressed or copied.
     """
 
-    def __init__(self, path):
+    def __init__(self, path, fields=None):
         self.path = Path(path)
         if not self.path.is_file():
             raise ValueError(f"{self.path}: no such file")
         try:
             with np.load(self.path, allow_pickle=False) as data:
-                self.arrays = {name: data[name] for name in data.files}
+                names = data.files if fields is None else [f for f in data.files if f in set(fields)]
+                self.arrays = {name: data[name] for name in names}
         except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
             raise ValueError(f"{self.path}: not a readable .npz file ({exc})") from exc
 

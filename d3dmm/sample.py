@@ -120,6 +120,33 @@ def save_sample(sample, path, compress=False):
     save_npz(path, arrays, compress=compress)
 
 
+def load_image_and_landmarks(path):
+    """What training needs of a sample file, without its depth (a tenth of the bytes).
+
+    Returns
+    -------
+    image : (H, W) or (H, W, 3) uint8
+    landmarks : (68, 2) float32, px; NaN where undefined
+    identity : str
+
+    Raises
+    ------
+    ValueError
+        Naming the file and field, as :func:`load_sample`.
+    """
+    r = NpzReader(path, fields=("format_version", "image", "landmarks", "identity"))
+    version = int(r.get("format_version", kind="iu", shape=()))
+    if version != SAMPLE_FORMAT_VERSION:
+        raise ValueError(f"{path}: field 'format_version' is {version}; this d3dmm reads sample format {SAMPLE_FORMAT_VERSION}")
+    image = r.get("image", kind="u")
+    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"{path}: field 'image' must be (H, W) or (H, W, 3) uint8, got {image.dtype} {image.shape}")
+    landmarks = r.get("landmarks", kind="f", shape=(N_LANDMARKS, 2))
+    if np.isinf(landmarks).any():
+        raise ValueError(f"{path}: field 'landmarks' must be float (68, 2) with NaN for undefined, got infinite values")
+    return image, landmarks, str(r.get("identity", kind="U", shape=()))
+
+
 def load_sample(path):
     """Read and check a sample file.
 

@@ -74,6 +74,34 @@ def test_bad_sample_fields(tmp_path, change, message):
     assert str(path) in str(info.value)
 
 
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (None, None),
+        ({"image": None}, "missing field 'image'"),
+        ({"image": np.zeros((20, 30), np.uint16)}, r"field 'image' must be \(H, W\) or \(H, W, 3\) uint8"),
+        ({"landmarks": np.zeros((67, 2), np.float32)}, r"field 'landmarks' has shape \(67, 2\)"),
+        ({"format_version": np.array(99)}, "format_version' is 99"),
+    ],
+)
+def test_training_reads_image_and_landmarks_only(tmp_path, change, message):
+    from d3dmm.sample import load_image_and_landmarks
+
+    path = tmp_path / "s.npz"
+    s = _sample()
+    save_sample(s, path)
+    if change is None:
+        image, landmarks, identity = load_image_and_landmarks(path)
+        np.testing.assert_array_equal(image, s.image)
+        np.testing.assert_array_equal(landmarks, s.landmarks)
+        assert identity == "s01"
+        return
+    _resave(path, **change)
+    with pytest.raises(ValueError, match=message) as info:
+        load_image_and_landmarks(path)
+    assert str(path) in str(info.value)
+
+
 def test_all_invalid_depth_and_truncated_file(tmp_path):
     path = tmp_path / "s.npz"
     save_sample(_sample(), path)

@@ -22,7 +22,7 @@ from d3dmm.fileio import save_npz, write_json, write_text
 from d3dmm.model_io import load_model_npz
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.protocol import SampleScorer
-from d3dmm.sample import load_sample
+from d3dmm.sample import load_image_and_landmarks, load_sample
 from d3dmm.targets import load_target
 
 from .baselines import landmark_linear_fit, mean_shape_fit
@@ -76,11 +76,8 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None)
     """
     train_idx = np.flatnonzero((fold_of != fold) & (fold_of >= 0))  # a negative fold: left out
     test_idx = np.flatnonzero(fold_of == fold)
-    images = []
-    for i in train_idx:
-        s = load_sample(files[i])  # keep the image, not the 7 MB of depth, for thousands of samples
-        images.append(TrainingImage(s.image, s.landmarks, s.identity))
-    del s
+    # The image and landmarks only, not the 7 MB of depth: thousands of samples, read fast.
+    images = [TrainingImage(*load_image_and_landmarks(files[i])) for i in train_idx]
     fitter, report = train_fitter(model, images, [targets[i] for i in train_idx], config.cascade, progress=False)
     rng = np.random.default_rng([seed, fold])
     c = config.cascade

@@ -13,7 +13,7 @@ from d3dmm.canonical import landmark_box
 from d3dmm.config import CascadeConfig
 from d3dmm.fitter import Fitter
 from d3dmm.posefit import fit_pose
-from d3dmm.sample import load_sample
+from d3dmm.sample import load_image_and_landmarks, load_sample
 from d3dmm.targets import load_target
 
 from .cascade import CascadeTrainer
@@ -51,18 +51,20 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
     manifest = read_manifest(data_dir)
     samples, targets = [], []
     for entry in tqdm(manifest["samples"], desc="load", unit="sample", disable=not progress):
-        sample = load_sample(Path(data_dir) / entry["file"])
+        file = Path(data_dir) / entry["file"]
         if targets_dir is not None:
             path = Path(targets_dir) / "targets" / Path(entry["file"]).name
             if not path.is_file():
                 continue  # registration failed for this sample: it has no target
             t = load_target(path)
             targets.append((t.alpha, t.pose))
+            samples.append(TrainingImage(*load_image_and_landmarks(file)))
         else:
+            sample = load_sample(file)
             if sample.alpha is None or sample.pose is None:
                 raise ValueError(f"{entry['file']}: no ground truth; pass the registration targets (--targets)")
             targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
-        samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity))
+            samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity))
     if not samples:
         raise ValueError(f"{data_dir}: no sample with a target")
     return samples, targets
