@@ -210,3 +210,17 @@ def test_patches_and_the_fixed_updater_train_save_and_load(trained, small_model,
     np.testing.assert_allclose(a.alpha, b.alpha, atol=1e-6)
     errors = [e["held_out"] for e in report["cascade_stage_errors"]]
     assert errors[1] < errors[0]  # the first application helps held-out faces
+
+
+def test_a_column_keeps_the_common_lambda_unless_its_own_is_clearly_better():
+    from training.ridge import choose_lambdas
+
+    # Held-out errors of 3 lambdas (rows) for 3 columns; the common lambda (lowest mean) is 10.
+    errors = np.array([[1.050, 0.995, 0.90],
+                       [0.950, 1.000, 0.95],
+                       [0.990, 1.100, 1.10]])
+    lambdas = [1.0, 10.0, 100.0]
+    np.testing.assert_array_equal(choose_lambdas(errors, lambdas), [10.0, 10.0, 10.0])
+    np.testing.assert_array_equal(choose_lambdas(errors, lambdas, per_target=True), [10.0, 1.0, 1.0])
+    # Column 1's own lambda is 0.5% better, column 2's 5%: only column 2 repays a factorisation.
+    np.testing.assert_array_equal(choose_lambdas(errors, lambdas, per_target=True, tolerance=0.01), [10.0, 10.0, 1.0])

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from tqdm import tqdm
 
 from d3dmm.cascade import Cascade, to_canonical_pose
+from d3dmm.hog import FeatureStack
 
 from .ridge import fit_stage, group_split
+
+BATCH = 256  # samples per feature gather: about 20 MB of cell corners
 
 
 class CascadeTrainer:
@@ -37,15 +42,19 @@ class CascadeTrainer:
         regressor applied at every stage (the classic Active Appearance Model update);
         either stops when a stage helps held-out faces by less than ``min_improvement``.
     per_parameter : bool
-        Each stage chooses lambda per parameter (see :func:`training.ridge.fit_stage`)
-        and updates only the parameters whose held-out error it lowers by at least
-        ``min_improvement``; the cascade stops when it lowers none. Else one lambda per
-        stage, and the cascade stops when the mean held-out error falls by less.
+        Each stage chooses lambda per parameter (see :func:`training.ridge.fit_stage`;
+        a parameter keeps the stage's common lambda unless its own lowers its held-out
+        error by ``min_improvement``) and updates only the parameters whose held-out
+        error it lowers by at least ``min_improvement``; the cascade stops when it lowers
+        none. Else one lambda per stage, and the cascade stops when the mean held-out
+        error falls by less.
+    n_jobs : int or None
+        Threads that bin the training images' gradients (None: one per CPU).
     """
 
     def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
                  held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4,
-                 features="hog", updater="ridge", per_parameter=True, progress=False):
+                 features="hog", updater="ridge", per_parameter=True, n_jobs=None, progress=False):
         self.n_stages = n_stages
         self.n_shape = n_shape
         self.lambdas = lambdas
@@ -59,6 +68,7 @@ class CascadeTrainer:
         self.features = features
         self.updater = updater
         self.per_parameter = per_parameter
+        self.n_jobs = n_jobs
         self.progress = progress
 
     def fit(self, model, grays, starts, targets, initial_landmarks, groups):
@@ -92,30 +102,39 @@ class CascadeTrainer:
                           self.features)
         constants = cascade.prepare(model)
         # A sample's canonical image is the same at every stage: bin its gradients once
-        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
-        sources, lms, current, goal = [], [], [], []
-        for gray, (a0, p0), (a1, p1), lm in zip(grays, starts, targets, initial_landmarks):
-            frame = cascade.frame(p0)
-            sources.append(cascade.feature_image(frame.warp(gray), compact=True))
+        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples),
+        # stacked so that each stage samples all of them in a few gathers.
+        sources = FeatureStack.empty(self.features, len(grays), (self.size, self.size))
+        frames = [cascade.frame(p0) for _, p0 in starts]
+
+        def add(i):
+            sources.add(i, cascade.feature_image(frames[i].warp(grays[i]), compact=True))
+
+        # Threads: OpenCV and numpy release the GIL for most of this (about 1.5 times faster on 2 cores).
+        with ThreadPoolExecutor(self.n_jobs) as pool:
+            list(pool.map(add, range(len(grays))))
+        lms, current, goal = [], [], []
+        for frame, (a0, p0), (a1, p1), lm in zip(frames, starts, targets, initial_landmarks):
             lms.append(frame.to_canonical(np.asarray(lm)[cascade.landmarks]))
             current.append(np.concatenate([_pad(a0, k), to_canonical_pose(p0, frame).vector]))
             goal.append(np.concatenate([_pad(a1, k), to_canonical_pose(p1, frame).vector]))
-        current, goal = np.array(current), np.array(goal)
+        current, goal, lms = np.array(current), np.array(goal), np.array(lms)
         train, held = group_split(groups, self.held_out_fraction, rng)
         scale = np.maximum((goal - current)[train].std(axis=0), 1e-9)
         errors = [self._errors(current, goal, scale, train, held)]
         chosen = []
         stages = range(self.n_stages)
         for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
-            x = np.array([cascade.features(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
-                         dtype=np.float32)
+            x = np.concatenate([cascade.features(sources[i : i + BATCH], constants, current[i : i + BATCH],
+                                                 lms[i : i + BATCH]).astype(np.float32)
+                                for i in range(0, len(sources), BATCH)])
             y = goal - current
             reused = self.updater == "fixed" and bool(cascade.stages)
             if reused:
                 (w, b), lam = cascade.stages[0], chosen[0]
             else:
                 w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed,
-                                         per_target=self.per_parameter)
+                                         per_target=self.per_parameter, tolerance=self.min_improvement)
             updated = current + x @ w + b
             per_parameter = self.per_parameter and not reused  # a reused regressor stays as it was
             if per_parameter:

@@ -62,11 +62,48 @@ def group_split(groups, held_out_fraction, rng):
     return ~mask, mask
 
 
-def select_lambda(x, y, train, held_out, lambdas, scale, per_target=False):
+def _shifted(k, lam):
+    """A copy of ``k + lam I`` (without allocating the identity: the Gram matrices are 200 MB)."""
+    out = k.copy()
+    out[np.diag_indices_from(out)] += lam
+    return out
+
+
+def choose_lambdas(errors, lambdas, per_target=False, tolerance=0.0):
+    """Each target column's lambda from the held-out errors of every lambda.
+
+    Parameters
+    ----------
+    errors : (n_lambdas, m) float
+        Held-out error of each lambda's fit, per target column.
+    lambdas : (n_lambdas,) float
+    per_target : bool
+        Else every column takes the lambda with the lowest mean error (the common one).
+    tolerance : float
+        With ``per_target``, a column takes its own best lambda only where that lowers its
+        error by at least this fraction below the common lambda's: each distinct lambda
+        costs a factorisation, which a column whose errors are flat does not repay.
+
+    Returns
+    -------
+    (m,) float
+    """
+    errors = np.asarray(errors)
+    lambdas = np.asarray(lambdas, dtype=float)
+    common = int(np.argmin(errors.mean(axis=1)))
+    if not per_target:
+        return np.full(errors.shape[1], lambdas[common])
+    own = np.argmin(errors, axis=0)
+    better = errors[own, np.arange(errors.shape[1])] < (1 - max(tolerance, 0.0)) * errors[common]
+    return lambdas[np.where(better, own, common)]
+
+
+def select_lambda(x, y, train, held_out, lambdas, scale, per_target=False, tolerance=0.0):
     """The lambda with the lowest held-out error, and every lambda's error.
 
     The error is the mean squared residual with each target column divided by ``scale``.
-    With ``per_target``, the lambda is chosen per column: an ``(m,)`` array.
+    With ``per_target``, the lambda is chosen per column (see :func:`choose_lambdas`):
+    an ``(m,)`` array.
     """
     errors = []
     for lam in lambdas:
@@ -74,12 +111,11 @@ def select_lambda(x, y, train, held_out, lambdas, scale, per_target=False):
         r = (y[held_out] - (x[held_out] @ w + b)) / scale
         errors.append(np.mean(r**2, axis=0))
     errors = np.array(errors)
-    if per_target:
-        return np.asarray(lambdas, dtype=float)[np.argmin(errors, axis=0)], errors.mean(axis=1).tolist()
-    return lambdas[int(np.argmin(errors.mean(axis=1)))], errors.mean(axis=1).tolist()
+    lam = choose_lambdas(errors, lambdas, per_target, tolerance)
+    return (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
 
 
-def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, per_target=False):
+def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, per_target=False, tolerance=0.0):
     """One cascade stage's regression: lambda chosen on held-out rows, fitted on training rows.
 
     In the dual case the Gram matrices are computed once (in float32, the costly
@@ -111,7 +147,7 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
     y = np.asarray(y, dtype=np.float64)
     tr, ho = np.flatnonzero(train), np.flatnonzero(held_out)
     if len(tr) >= x.shape[1]:
-        lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale, per_target)
+        lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale, per_target, tolerance)
         if not per_target:
             w, b = ridge_fit(x[tr], y[tr], lam)
             return w, b, lam, errors
@@ -133,18 +169,15 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
     errors = []
     y_sel = y[tr][sel]
     for lam in lambdas:
-        a = cho_solve(cho_factor(k_sel + lam * np.eye(len(sel)), lower=True, check_finite=False), y_sel - my,
-                      check_finite=False)
+        a = cho_solve(cho_factor(_shifted(k_sel, lam), lower=True, overwrite_a=True, check_finite=False),
+                      y_sel - my, check_finite=False)
         errors.append(np.mean(((y[ho] - (k_held @ a + my)) / scale) ** 2, axis=0))
     errors = np.array(errors)  # (lambdas, m)
-    if per_target:
-        lam = np.asarray(lambdas, dtype=float)[np.argmin(errors, axis=0)]
-    else:
-        lam = np.full(y.shape[1], float(lambdas[int(np.argmin(errors.mean(axis=1)))]))
+    lam = choose_lambdas(errors, lambdas, per_target, tolerance)
     a = np.empty((len(tr), y.shape[1]))
     for value in np.unique(lam):  # one factorisation per distinct lambda
         cols = lam == value
-        a[:, cols] = cho_solve(cho_factor(k_tr + value * np.eye(len(tr)), lower=True, check_finite=False),
+        a[:, cols] = cho_solve(cho_factor(_shifted(k_tr, value), lower=True, overwrite_a=True, check_finite=False),
                                y[tr][:, cols] - my[cols], check_finite=False)
     # In single precision, like the Gram matrix: w sums the rows, it needs no more digits.
     w = (xt.T @ a.astype(np.float32)).astype(np.float64)
