@@ -90,50 +90,20 @@ class Cascade:
         return model.mean[vid], basis, normals
 
     def project(self, constants, params):
-        """Projected landmarks and their visibility for canonical parameters.
-
-        Parameters
-        ----------
-        constants : tuple
-            From :meth:`prepare`.
-        params : (..., n_shape + 6) float
-            One sample's parameters, or a stack of them.
-
-        Returns
-        -------
-        points : (..., L, 2) float, canonical pixels
-        visible : (..., L) bool
-        """
+        """Projected landmarks (L, 2) and visibility (L,) for canonical parameters ``params``."""
         mean, basis, normals = constants
-        params = np.asarray(params, dtype=float)
-        shape = mean + (params[..., : self.n_shape] @ basis.T).reshape(params.shape[:-1] + mean.shape)
-        p = params[..., self.n_shape :]
-        rotation = rotvec_to_matrix(p[..., 1:4])  # once for both uses (as WeakPerspectivePose.project)
-        visible = (normals @ rotation[..., 2, :, None])[..., 0] < 0
-        points = shape @ np.swapaxes(rotation[..., :2, :], -1, -2)
-        return np.exp(p[..., 0])[..., None, None] * points + p[..., None, 4:6], visible
+        shape = mean + (basis @ params[: self.n_shape]).reshape(-1, 3)
+        p = params[self.n_shape :]
+        rotation = rotvec_to_matrix(p[1:4])  # once for both uses (as WeakPerspectivePose.project)
+        visible = normals @ rotation[2] < 0
+        return np.exp(p[0]) * (shape @ rotation[:2].T) + p[4:6], visible
 
-    def features(self, source, constants, params, initial_landmarks):
-        """Masked HOG at the projected landmarks, then the initial-landmark residuals.
-
-        Parameters
-        ----------
-        source : HogImage or PatchImage, or FeatureStack
-            One image's feature source, or a stack of them.
-        constants : tuple
-            From :meth:`prepare`.
-        params : (n_shape + 6,) float, or (N, n_shape + 6) for a stack
-        initial_landmarks : (L, 2) float, or (N, L, 2); canonical pixels, NaN allowed
-
-        Returns
-        -------
-        (d,) float, or (N, d)
-        """
+    def features(self, hog, constants, params, initial_landmarks):
+        """(d,) float: masked HOG at the projected landmarks, then the initial-landmark residuals."""
         points, visible = self.project(constants, params)
-        d = source.descriptors(points, self.cell_px, self.n_cells) * visible[..., None]
-        residual = np.nan_to_num((initial_landmarks - points) / self.size)
-        lead = points.shape[:-2]
-        return np.concatenate([d.reshape(lead + (-1,)), residual.reshape(lead + (-1,))], axis=-1)
+        d = hog.descriptors(points, self.cell_px, self.n_cells) * visible[:, None]
+        residual = (initial_landmarks - points) / self.size
+        return np.concatenate([d.reshape(-1), np.nan_to_num(residual).reshape(-1)])
 
     def run_params(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
         """Apply the stages; the canonical parameters after each, and the frame.

@@ -91,19 +91,26 @@ class HogImage:
         (L, n_cells, n_cells, channels) float
             Cells outside the image count only their pixels inside it (empty cells are 0).
         """
-        return gather_cells(self._rows[None], self.shape, np.asarray(points, dtype=float)[None], cell_px, n_cells)[0]
+        points = np.asarray(points, dtype=float)
+        h, w = self.shape
+        half = n_cells * cell_px / 2.0
+        offsets = np.arange(n_cells + 1) * cell_px
+        x_edges = np.clip(np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets, 0, w)
+        y_edges = np.clip(np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets, 0, h)
+        # One gather of the (n_cells + 1)^2 cell corners per point, then differences.
+        flat = y_edges[:, :, None] * (w + 1) + x_edges[:, None, :]
+        corners = np.take(self._rows, flat, axis=0)  # (L, n+1, n+1, 9); take beats 2-D fancy indexing
+        sums = corners[:, 1:, 1:] - corners[:, :-1, 1:] - corners[:, 1:, :-1] + corners[:, :-1, :-1]
+        dy = np.diff(y_edges, axis=1)[:, :, None]
+        dx = np.diff(x_edges, axis=1)[:, None, :]
+        return sums / np.maximum(dy * dx, 1)[..., None]
 
     def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
         """HOG descriptors ``(L, n_cells^2 * 9)``: the cells round each point, L2-Hys normalised."""
-        return self.normalise(self.cells(points, cell_px, n_cells), eps)
-
-    @staticmethod
-    def normalise(cells, eps=1e-6):
-        """Cells ``(..., L, n, n, C)`` to descriptors ``(..., L, n * n * C)``, L2-Hys normalised."""
-        d = cells.reshape(cells.shape[:-3] + (-1,))
-        d = d / np.sqrt(np.sum(d**2, axis=-1, keepdims=True) + eps**2)
+        d = self.cells(points, cell_px, n_cells).reshape(len(points), -1)
+        d = d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
         d = np.minimum(d, 0.2)
-        return d / np.sqrt(np.sum(d**2, axis=-1, keepdims=True) + eps**2)
+        return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
 
 
 class PatchImage(HogImage):
@@ -120,90 +127,12 @@ class PatchImage(HogImage):
     def __init__(self, gray, compact=False):
         self._set_channels(np.asarray(gray, dtype=np.float32), compact)
 
-    @staticmethod
-    def normalise(cells, eps=1e-6):
-        """Cells ``(..., L, n, n, 1)`` to patches ``(..., L, n * n)``: each patch's mean removed
-        and L2 normalised (invariant to the brightness and contrast of the lighting)."""
-        d = cells.reshape(cells.shape[:-3] + (-1,))
-        d = d - d.mean(axis=-1, keepdims=True)
-        return d / np.sqrt(np.sum(d**2, axis=-1, keepdims=True) + eps**2)
+    def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
+        """Patches ``(L, n_cells^2)``: cell means, each patch's mean removed and L2 normalised
+        (invariant to the brightness and contrast of the lighting)."""
+        d = self.cells(points, cell_px, n_cells).reshape(len(points), -1)
+        d = d - d.mean(axis=1, keepdims=True)
+        return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
 
 
 FEATURES = {"hog": HogImage, "patches": PatchImage}
-
-
-def gather_cells(rows, shape, points, cell_px, n_cells):
-    """Cell means round points in a stack of integral images, in one gather.
-
-    Parameters
-    ----------
-    rows : (N, (H + 1) * (W + 1), C) float
-        Each image's integral image, one row per integral pixel.
-    shape : (int, int)
-        The images' size (H, W).
-    points : (N, L, 2) float, pixels (x, y)
-        The points in each image.
-    cell_px, n_cells : int
-
-    Returns
-    -------
-    (N, L, n_cells, n_cells, C) float
-        Cells outside the image count only their pixels inside it (empty cells are 0).
-    """
-    h, w = shape
-    half = n_cells * cell_px / 2.0
-    offsets = np.arange(n_cells + 1) * cell_px
-    x_edges = np.clip(np.rint(points[..., 0:1] - half + 0.5).astype(int) + offsets, 0, w)  # (N, L, n + 1)
-    y_edges = np.clip(np.rint(points[..., 1:2] - half + 0.5).astype(int) + offsets, 0, h)
-    # One gather of the (n_cells + 1)^2 cell corners per point, then differences.
-    flat = y_edges[..., :, None] * (w + 1) + x_edges[..., None, :]
-    flat += (np.arange(len(rows)) * rows.shape[1])[:, None, None, None]
-    corners = np.take(rows.reshape(-1, rows.shape[2]), flat, axis=0)  # take beats fancy indexing
-    sums = corners[..., 1:, 1:, :] - corners[..., :-1, 1:, :] - corners[..., 1:, :-1, :] + corners[..., :-1, :-1, :]
-    dy = np.diff(y_edges, axis=-1)[..., :, None]
-    dx = np.diff(x_edges, axis=-1)[..., None, :]
-    return sums / np.maximum(dy * dx, 1)[..., None]
-
-
-class FeatureStack:
-    """Many same-sized images' feature sources stacked, to sample them all at once.
-
-    A trainer samples every training image at every stage; one gather for a batch of
-    images replaces thousands of small per-image calls.
-
-    Parameters
-    ----------
-    kind : {"hog", "patches"}
-    rows : (N, (H + 1) * (W + 1), C) float32
-        The images' integral images (see :meth:`add`).
-    shape : (int, int)
-        The images' size (H, W).
-    """
-
-    def __init__(self, kind, rows, shape):
-        self.kind = kind
-        self.rows = rows
-        self.shape = shape
-
-    @classmethod
-    def empty(cls, kind, n, shape):
-        channels = N_BINS if kind == "hog" else 1
-        return cls(kind, np.empty((n, (shape[0] + 1) * (shape[1] + 1), channels), np.float32), shape)
-
-    def add(self, i, source):
-        """Store image ``i``'s source (a :class:`HogImage` or ``PatchImage`` of ``shape``)."""
-        if source.shape != self.shape:
-            raise ValueError(f"feature stack: image {i} is {source.shape}, expected {self.shape}")
-        self.rows[i] = source._rows
-
-    def __len__(self):
-        return len(self.rows)
-
-    def __getitem__(self, rows):
-        """The stack of the images ``rows`` (a slice: a view, no copy)."""
-        return FeatureStack(self.kind, self.rows[rows], self.shape)
-
-    def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
-        """Descriptors ``(N, L, d)`` at points ``(N, L, 2)``, as each image's ``descriptors``."""
-        cells = gather_cells(self.rows, self.shape, np.asarray(points, dtype=float), cell_px, n_cells)
-        return FEATURES[self.kind].normalise(cells, eps)

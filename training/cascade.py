@@ -8,11 +8,8 @@ import numpy as np
 from tqdm import tqdm
 
 from d3dmm.cascade import Cascade, to_canonical_pose
-from d3dmm.hog import FeatureStack
 
 from .ridge import fit_stage, group_split
-
-BATCH = 256  # samples per feature gather: about 20 MB of cell corners
 
 
 class CascadeTrainer:
@@ -102,32 +99,26 @@ class CascadeTrainer:
                           self.features)
         constants = cascade.prepare(model)
         # A sample's canonical image is the same at every stage: bin its gradients once
-        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples),
-        # stacked so that each stage samples all of them in a few gathers.
-        sources = FeatureStack.empty(self.features, len(grays), (self.size, self.size))
+        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
         frames = [cascade.frame(p0) for _, p0 in starts]
-
-        def add(i):
-            sources.add(i, cascade.feature_image(frames[i].warp(grays[i]), compact=True))
-
-        # Threads: OpenCV and numpy release the GIL for most of this (about 1.5 times faster on 2 cores).
+        # Threads: OpenCV and numpy release the GIL for most of this.
         with ThreadPoolExecutor(self.n_jobs) as pool:
-            list(pool.map(add, range(len(grays))))
+            sources = list(pool.map(lambda i: cascade.feature_image(frames[i].warp(grays[i]), compact=True),
+                                    range(len(grays))))
         lms, current, goal = [], [], []
         for frame, (a0, p0), (a1, p1), lm in zip(frames, starts, targets, initial_landmarks):
             lms.append(frame.to_canonical(np.asarray(lm)[cascade.landmarks]))
             current.append(np.concatenate([_pad(a0, k), to_canonical_pose(p0, frame).vector]))
             goal.append(np.concatenate([_pad(a1, k), to_canonical_pose(p1, frame).vector]))
-        current, goal, lms = np.array(current), np.array(goal), np.array(lms)
+        current, goal = np.array(current), np.array(goal)
         train, held = group_split(groups, self.held_out_fraction, rng)
         scale = np.maximum((goal - current)[train].std(axis=0), 1e-9)
         errors = [self._errors(current, goal, scale, train, held)]
         chosen = []
         stages = range(self.n_stages)
         for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
-            x = np.concatenate([cascade.features(sources[i : i + BATCH], constants, current[i : i + BATCH],
-                                                 lms[i : i + BATCH]).astype(np.float32)
-                                for i in range(0, len(sources), BATCH)])
+            x = np.array([cascade.features(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
+                         dtype=np.float32)
             y = goal - current
             reused = self.updater == "fixed" and bool(cascade.stages)
             if reused:
