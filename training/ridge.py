@@ -156,16 +156,16 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
             cols = lam == value
             w[:, cols], b[cols] = ridge_fit(x[tr], y[tr][:, cols], value)
         return w, b, lam, errors
-    mx = x[tr].mean(axis=0)
+    xt = x[tr]  # a copy, centred in place: the (n, d) arrays are hundreds of MB
+    mx = xt.mean(axis=0)
     my = y[tr].mean(axis=0)
-    xc = x - mx
-    xt = xc[tr]
+    xt -= mx
     k_tr = (xt @ xt.T).astype(np.float64)
     sel = np.arange(len(tr))  # positions within the training rows
     if len(tr) > max_select:
         sel = np.sort(np.random.default_rng(seed).choice(len(tr), max_select, replace=False))
     k_sel = k_tr[np.ix_(sel, sel)]  # the selection rows' Gram matrix is a block of the training one
-    k_held = (xc[ho] @ xt[sel].T).astype(np.float64)
+    k_held = ((x[ho] - mx) @ xt[sel].T).astype(np.float64)
     errors = []
     y_sel = y[tr][sel]
     for lam in lambdas:
