@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -102,7 +103,7 @@ class CascadeTrainer:
         # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
         frames = [cascade.frame(p0) for _, p0 in starts]
         # Threads: OpenCV and numpy release the GIL for most of this.
-        with ThreadPoolExecutor(self.n_jobs) as pool:
+        with ThreadPoolExecutor(self.n_jobs or os.cpu_count()) as pool:
             sources = list(pool.map(lambda i: cascade.feature_image(frames[i].warp(grays[i]), compact=True),
                                     range(len(grays))))
         lms, current, goal = [], [], []
