@@ -47,7 +47,7 @@ class CascadeTrainer:
         none. Else one lambda per stage, and the cascade stops when the mean held-out
         error falls by less.
     n_jobs : int or None
-        Threads that bin the training images' gradients (None: one per CPU).
+        Threads that bin the training images' gradients (None: one per CPU the process may run on).
     """
 
     def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
@@ -103,7 +103,7 @@ class CascadeTrainer:
         # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
         frames = [cascade.frame(p0) for _, p0 in starts]
         # Threads: OpenCV and numpy release the GIL for most of this.
-        with ThreadPoolExecutor(self.n_jobs or os.cpu_count()) as pool:
+        with ThreadPoolExecutor(self.n_jobs or len(os.sched_getaffinity(0))) as pool:
             sources = list(pool.map(lambda i: cascade.feature_image(frames[i].warp(grays[i]), compact=True),
                                     range(len(grays))))
         lms, current, goal = [], [], []
