@@ -122,6 +122,10 @@ class Cascade:
             The start, then the estimate after each stage, in the canonical frame.
         frame : Frame
         """
+        initial_landmarks = np.asarray(initial_landmarks, dtype=float)
+        if initial_landmarks.shape != (len(self.landmarks), 2):
+            raise ValueError(f"initial_landmarks: expected the cascade's {len(self.landmarks)} landmarks, shape "
+                             f"({len(self.landmarks)}, 2), got {initial_landmarks.shape}")
         constants = constants or self.prepare(model)
         frame = self.frame(pose)
         hog = self.feature_image(frame.warp(image))

@@ -18,9 +18,23 @@ def _add_config(p):
     p.add_argument("--config", metavar="FILE", help="TOML config (every key has a default)")
 
 
+def _add_model(p, default):
+    p.add_argument("--model", metavar="PATH",
+                   help=f"model file (.npz, BFM 2009 .mat, BFM 2017 .h5; default {default}; overrides [model] path)")
+    p.add_argument("--landmarks", metavar="TOML",
+                   help="eos landmark mapping (needed for BFM files; replaces a .npz's landmarks; overrides [model] landmarks)")
+    p.add_argument("--regions", metavar="JSON", help="region file (optional; overrides [model] regions)")
+
+
+def _model(args, config, default=None):
+    """The model of ``--model``/``--landmarks``/``--regions`` and ``[model]``: ``(model, source)``."""
+    from .model_io import model_from_config
+
+    return model_from_config(config.model, args.model, args.landmarks, args.regions, default=default)
+
+
 def _cmd_synth(args):
     from .config import load_config
-    from .model_io import load_model
 
     config = load_config(args.config)
     data = config.data
@@ -31,9 +45,7 @@ def _cmd_synth(args):
     data.validate("command line")
     from training.synth import synthesize
 
-    model, source = None, "builtin"
-    if args.model:
-        model, source = load_model(args.model, landmarks=args.landmarks, regions=args.regions), args.model
+    model, source = _model(args, config)
     manifest = synthesize(config, args.out, n_jobs=args.jobs, previews=args.previews or None, model=model,
                           model_source=source)
     summary = {k: manifest[k] for k in ("n_samples", "invalid_fraction_mean", "model_floor_rms_mm", "seconds")}
@@ -44,15 +56,9 @@ def _cmd_synth(args):
 
 def _cmd_model(args):
     from .config import load_config
-    from .model_io import load_model, save_model_npz
+    from .model_io import save_model_npz
 
-    if args.model:
-        model = load_model(args.model, landmarks=args.landmarks, regions=args.regions)
-    else:
-        from .builtin import builtin_model
-
-        c = load_config(args.config).model
-        model = builtin_model(c.seed, c.identities, c.spacing_mm, c.components or None)
+    model, _ = _model(args, load_config(args.config))
     if args.out:
         save_model_npz(model, args.out)
     info = {
@@ -74,23 +80,31 @@ def _cmd_register(args):
     config = load_config(args.config)
     from registration.batch import register_dataset
 
-    summary = register_dataset(args.data, args.out, model_path=args.model, config=config.registration,
-                               n_jobs=args.jobs, scheduler=args.scheduler)
+    model, source = _model(args, config, default=_dataset_model(args.data))
+    summary = register_dataset(args.data, args.out, model=model, config=config.registration, n_jobs=args.jobs,
+                               scheduler=args.scheduler, model_source=source)
     print(json.dumps({k: v for k, v in summary.items() if k != "failures"}))
     for failure in summary["failures"]:
         print(f"failed: {failure['sample']}: {failure['error']}", file=sys.stderr)
     return 1 if summary["failed"] else 0
 
 
+def _dataset_model(data_dir):
+    """A data set's own model file (its manifest may name another than ``model.npz``)."""
+    from registration.batch import read_manifest
+
+    model = read_manifest(data_dir).get("model")
+    return Path(data_dir) / (model.get("file", "model.npz") if isinstance(model, dict) else "model.npz")
+
+
 def _cmd_train(args):
     from .config import load_config
-    from .model_io import load_model
 
     config = load_config(args.config)
     from training.train import load_training_set, train_fitter
 
+    model, _ = _model(args, config, default=_dataset_model(args.data))
     samples, targets = load_training_set(args.data, args.targets)
-    model = load_model(args.model if args.model else Path(args.data) / "model.npz")
     fitter, report = train_fitter(model, samples, targets, config.cascade)
     fitter.save(args.out)
     print(json.dumps({"out": args.out, "cascade_stages": len(fitter.cascade.stages),
@@ -239,9 +253,7 @@ def build_parser():
                        description="Write a synthetic data set of depth/image samples with ground truth.")
     _add_config(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
-    p.add_argument("--model", metavar="PATH", help="model file (.npz, BFM 2009 .mat, BFM 2017 .h5); default built-in")
-    p.add_argument("--landmarks", metavar="TOML", help="eos landmark mapping, for BFM files")
-    p.add_argument("--regions", metavar="JSON", help="region file, optional")
+    _add_model(p, "the built-in model of [model]")
     p.add_argument("--identities", type=int, help="number of identities (overrides [data])")
     p.add_argument("--samples-per-identity", type=int, dest="samples_per_identity", help="samples per identity")
     p.add_argument("--seed", type=int, help="data set seed")
@@ -254,7 +266,7 @@ def build_parser():
     _add_config(p)
     p.add_argument("--data", required=True, metavar="DIR", help="data set directory (manifest.json, samples/)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
-    p.add_argument("--model", metavar="PATH", help="model file; default the data set's own model.npz")
+    _add_model(p, "the data set's own model.npz")
     p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
     p.set_defaults(func=_cmd_register)
@@ -264,7 +276,7 @@ def build_parser():
     _add_config(p)
     p.add_argument("--data", required=True, metavar="DIR", help="data set directory")
     p.add_argument("--targets", metavar="DIR", help="registration output (d3dmm register); default the synthetic ground truth")
-    p.add_argument("--model", metavar="PATH", help="model file; default the data set's model.npz")
+    _add_model(p, "the data set's own model.npz")
     p.add_argument("--out", required=True, metavar="FITTER.npz")
     p.set_defaults(func=_cmd_train)
 
@@ -309,9 +321,7 @@ def build_parser():
     p = sub.add_parser("model", help="describe or export a morphable model",
                        description="Build or load a model, print its summary, optionally save it as .npz.")
     _add_config(p)
-    p.add_argument("--model", metavar="PATH", help="model file; default the built-in model of [model]")
-    p.add_argument("--landmarks", metavar="TOML", help="eos landmark mapping, for BFM files")
-    p.add_argument("--regions", metavar="JSON", help="region file, optional")
+    _add_model(p, "the built-in model of [model]")
     p.add_argument("--out", metavar="FILE.npz", help="write the model in the d3dmm .npz format")
     p.set_defaults(func=_cmd_model)
     return parser

@@ -164,7 +164,9 @@ class Fitter:
                 raise ValueError("landmarks: infinite values (use NaN for unknown)")
         pose = self.initial_pose(landmarks)
         c = self.cascade
-        params, frame = c.run_params(self.model, image, np.zeros(c.n_shape), pose, landmarks, self._constants)
+        # The cascade samples its own landmarks (the model's defined ones), in its order.
+        params, frame = c.run_params(self.model, image, np.zeros(c.n_shape), pose, landmarks[c.landmarks],
+                                     self._constants)
         alpha_std, pose = c.to_image(params[-1], frame)
         alpha = np.zeros(self.model.n_components)
         alpha[: len(alpha_std)] = alpha_std * self.model.std[: len(alpha_std)]

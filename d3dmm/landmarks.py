@@ -1,6 +1,10 @@
 """The iBUG / Multi-PIE 68-point markup: index groups (0-based)."""
 
 N_LANDMARKS = 68
+# The fewest landmarks a model may define. A weak-perspective pose has 6 degrees of
+# freedom and its fit needs 4 points; 6 leave the detector, the pose start and the
+# landmark fits over-determined with a few points lost to a hole or a failed detection.
+MIN_LANDMARKS = 6
 
 JAW = tuple(range(0, 17))
 RIGHT_BROW = tuple(range(17, 22))  # the subject's right, image left in a frontal view
@@ -13,5 +17,6 @@ LEFT_EYE = tuple(range(42, 48))
 OUTER_LIPS = tuple(range(48, 60))
 INNER_LIPS = tuple(range(60, 68))
 MOUTH = OUTER_LIPS + INNER_LIPS
+OUTER_EYE_CORNERS = (36, 45)
 BROWS = RIGHT_BROW + LEFT_BROW
 EYES = RIGHT_EYE + LEFT_EYE

@@ -9,11 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from .landmarks import LEFT_EYE, MOUTH, N_LANDMARKS, NOSE_TIP, RIGHT_EYE
+from .landmarks import MIN_LANDMARKS, N_LANDMARKS
+from .regions import default_facial_component, narrowed_face, scan_visible_face, vertices_near
 
-FACIAL_COMPONENT_RADIUS_MM = 25.0
+__all__ = ["MorphableModel", "default_facial_component", "vertices_near"]
+
 ORTHONORMAL_TOLERANCE = 1e-4
 
 
@@ -33,9 +34,11 @@ class MorphableModel:
         Vertex ids, counter-clockwise seen from the camera of a frontal face.
     landmark_ids : (68,) int
         Vertex id of each iBUG 68-point landmark (0-based index), -1 where the model
-        defines none.
+        defines none; at least ``MIN_LANDMARKS`` (6) defined.
     regions : dict of str to (n,) bool
-        At least ``face`` and ``facial_component``.
+        At least ``face`` and ``facial_component``. ``face`` is narrowed to the part a
+        frontal scan sees when it reaches beyond it, and defaults to that part (see
+        :mod:`d3dmm.regions`).
     albedo_mean : (n, 3) float in [0, 1], optional
     albedo_basis : (3n, ka) float, optional
     albedo_variances : (ka,) float, optional
@@ -86,25 +89,33 @@ class MorphableModel:
             raise ValueError(f"model landmark_ids: expected {N_LANDMARKS} integers, got {landmark_ids.dtype} {landmark_ids.shape}")
         if np.any(landmark_ids >= n) or np.any(landmark_ids < -1):
             raise ValueError(f"model landmark_ids: ids outside [0, {n}) (use -1 for undefined)")
-        if not np.any(landmark_ids >= 0):
-            raise ValueError("model landmark_ids: no landmark defined")
+        defined = int(np.count_nonzero(landmark_ids >= 0))
+        if defined < MIN_LANDMARKS:
+            raise ValueError(f"model landmark_ids: {defined} landmarks defined; d3dmm needs at least {MIN_LANDMARKS} "
+                             "(a landmark mapping with the eyes, nose and mouth)")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "basis", basis)
         object.__setattr__(self, "variances", variances)
         object.__setattr__(self, "triangles", triangles.astype(np.int64))
         object.__setattr__(self, "landmark_ids", landmark_ids.astype(np.int64))
-        object.__setattr__(self, "regions", self._checked_regions(dict(self.regions), mean, landmark_ids))
+        object.__setattr__(self, "regions", self._checked_regions(dict(self.regions), mean, triangles, landmark_ids))
         self._check_albedo(n)
 
     @staticmethod
-    def _checked_regions(regions, mean, landmark_ids):
+    def _checked_regions(regions, mean, triangles, landmark_ids):
         n = mean.shape[0]
         for name, mask in regions.items():
             mask = np.asarray(mask)
             if mask.shape != (n,) or mask.dtype != bool:
                 raise ValueError(f"model region {name!r}: expected ({n},) bool, got {mask.dtype} {mask.shape}")
             regions[name] = mask
-        regions.setdefault("face", np.ones(n, dtype=bool))
+        # The face as a frontal scan sees it (see d3dmm.regions): a whole-head region or
+        # none at all is narrowed to that part.
+        visible = scan_visible_face(mean, triangles, landmark_ids)
+        face = narrowed_face(regions.get("face", np.ones(n, dtype=bool)), visible)
+        if not face.any():
+            raise ValueError("model region 'face': no vertex of it faces a frontal camera within the landmarks' hull")
+        regions["face"] = face
         if "facial_component" not in regions:
             regions["facial_component"] = default_facial_component(mean, landmark_ids)
         return regions
@@ -229,32 +240,3 @@ class MorphableModel:
     def vertices_near(self, centres, radius_mm):
         """(n,) bool: vertices of the mean within ``radius_mm`` of any of ``centres`` (c, 3), mm."""
         return vertices_near(self.mean, centres, radius_mm)
-
-
-def default_facial_component(mean, landmark_ids, radius_mm=FACIAL_COMPONENT_RADIUS_MM):
-    """Vertices within ``radius_mm`` of an eye centre, the nose tip or the mouth centre.
-
-    Centres missing from the model's landmarks are skipped.
-
-    Returns
-    -------
-    (n,) bool
-    """
-    landmark_ids = np.asarray(landmark_ids)
-    centres = []
-    for group in (RIGHT_EYE, LEFT_EYE, (NOSE_TIP,), MOUTH):
-        ids = landmark_ids[list(group)]
-        ids = ids[ids >= 0]
-        if ids.size:
-            centres.append(mean[ids].mean(axis=0))
-    return vertices_near(mean, centres, radius_mm)
-
-
-def vertices_near(points, centres, radius_mm):
-    """(n,) bool: which of ``points`` (n, 3) lie within ``radius_mm`` of any of ``centres`` (c, 3)."""
-    centres = np.asarray(centres, dtype=float).reshape(-1, 3)
-    mask = np.zeros(len(points), dtype=bool)
-    if len(centres):
-        for hit in cKDTree(points).query_ball_point(centres, radius_mm):
-            mask[hit] = True
-    return mask

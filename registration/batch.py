@@ -20,7 +20,7 @@ from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
 from d3dmm.fileio import NpzReader, write_json
-from d3dmm.model_io import cached_model, load_model
+from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
 from d3dmm.sample import load_sample
 from d3dmm.targets import Target, save_target
 
@@ -59,16 +59,48 @@ def register_one(model_path, sample_path, out_path, config_dict, single_thread=F
             "observed_fraction": float(result.observed.mean()), "landmarks_used": result.landmarks_used,
             "factorisations": result.factorisations, "cg_iterations": result.cg_iterations,
             "diagnostics": result.diagnostics, "seconds": result.seconds,
+            **truth_errors(model, result.fit.vertices(model), sample.vertices),
         }
         save_target(Target(result.vertices, result.observed, result.alpha, result.pose, meta), out_path)
-        return {"sample": str(sample_path), "ok": True, "scan_residual_mm": result.scan_residual_mm,
-                "target_rms_mm": result.target_rms_mm, "seconds": result.seconds}
+        return {"sample": str(sample_path), "ok": True, **{k: meta[k] for k in SUMMARY_KEYS if k in meta},
+                "seconds": result.seconds}
     except Exception as exc:  # one bad sample must not stop the batch
         return {"sample": str(sample_path), "ok": False, "error": f"{type(exc).__name__}: {exc}",
                 "trace": traceback.format_exc(limit=3), "seconds": time.perf_counter() - start}
 
 
-def register_dataset(data_dir, out_dir, model_path=None, config=None, n_jobs=1, scheduler=None, progress=True):
+# Per-target values the summary averages (the truth errors only where the samples have a truth).
+SUMMARY_KEYS = ("scan_residual_mm", "target_rms_mm", "target_error_all_mm", "target_error_face_mm",
+                "target_error_all_max_mm")
+
+
+def truth_errors(model, fitted, truth):
+    """The target fit's distance to the true surface, over every vertex and over the scan-visible face.
+
+    Depth RMSE sees only what the scan sees; a whole-head model's unseen sides show here.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    fitted : (n, 3) float, camera-frame mm
+    truth : (n, 3) float or None
+        The sample's true vertices (synthetic data of the same model); None gives ``{}``.
+
+    Returns
+    -------
+    dict
+        ``target_error_all_mm`` and ``target_error_face_mm`` (mean distances) and
+        ``target_error_all_max_mm``.
+    """
+    if truth is None or np.shape(truth) != np.shape(fitted):
+        return {}
+    d = np.linalg.norm(np.asarray(fitted) - np.asarray(truth), axis=1)
+    return {"target_error_all_mm": float(d.mean()), "target_error_face_mm": float(d[model.regions["face"]].mean()),
+            "target_error_all_max_mm": float(d.max())}
+
+
+def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, scheduler=None, progress=True,
+                     model_source=None):
     """Register every sample of a data set.
 
     Parameters
@@ -76,37 +108,51 @@ def register_dataset(data_dir, out_dir, model_path=None, config=None, n_jobs=1, 
     data_dir : str or Path
         A data set (``manifest.json``, ``samples/``).
     out_dir : str or Path
-    model_path : str or Path, optional
-        Default: the model the data set was made with (its ``model.npz``).
+    model : MorphableModel, optional
+        Default: the model the data set was made with (its ``model.npz``). A given model
+        is written to ``OUT/model.npz``, which the workers read.
     config : RegistrationConfig, optional
     n_jobs : int
     scheduler : str, optional
         Address of a Dask scheduler; the same joblib code then runs on that cluster.
+    model_source : str, optional
+        How the model was given, recorded in ``OUT/settings.json``.
 
     Returns
     -------
     dict
-        The summary, also written to ``OUT/summary.json``.
+        The summary, also written to ``OUT/summary.json``: counts, failures, the means of
+        the scan residual, of the template-to-fit RMS and, for synthetic data, of the
+        targets' distance to the truth over all vertices and over the scan-visible face.
     """
     from joblib import Parallel, delayed, parallel_config
     from tqdm import tqdm
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     manifest = read_manifest(data_dir)
-    if model_path is None:
-        model_path = data_dir / manifest.get("model", {}).get("file", "model.npz")
-    load_model(model_path)  # fail early, before any work, on an unreadable model
+    own_path = data_dir / manifest.get("model", {}).get("file", "model.npz")
+    # The workers read the model from a file: the data set's own when it is that model,
+    # else a copy beside the targets.
+    model_path = own_path
+    if model is None:
+        model_source = str(own_path)
+        model = load_model(own_path)  # fail early, before any work, on an unreadable model
+    elif not (own_path.is_file() and model_fingerprint(load_model(own_path)) == model_fingerprint(model)):
+        model_path = out_dir / "model.npz"
+    fingerprint = model_fingerprint(model)
     config = config or RegistrationConfig()
     config_dict = asdict(config)
     settings_path = out_dir / "settings.json"
-    settings = {"data": str(data_dir.resolve()), "model": str(Path(model_path).resolve()), "registration": config_dict}
+    settings = {"data": str(data_dir.resolve()), "model": fingerprint, "registration": config_dict}
     if settings_path.is_file():
         old = json.loads(settings_path.read_text())
-        if old != settings:
+        if {k: old.get(k) for k in settings} != settings:
             raise ValueError(f"{settings_path}: {out_dir} holds targets made from other data, model or settings; "
                              "use a new --out directory")
     else:
-        write_json(settings_path, settings)
+        write_json(settings_path, {**settings, "model_source": str(model_source or "given")})
+    if model_path != own_path and not model_path.is_file():
+        save_model_npz(model, model_path)
     samples = [data_dir / s["file"] for s in manifest["samples"]]
     todo = [s for s in samples if not target_path(out_dir, s).is_file()]
     start = time.perf_counter()
@@ -144,10 +190,11 @@ def register_dataset(data_dir, out_dir, model_path=None, config=None, n_jobs=1, 
         "targets": len(every),
         "failed": len(failures),
         "failures": failures,
-        "mean_scan_residual_mm": float(np.mean([r["scan_residual_mm"] for r in every])) if every else None,
-        "mean_target_rms_mm": float(np.mean([r["target_rms_mm"] for r in every])) if every else None,
-        "mean_seconds_per_scan": float(np.mean([r["seconds"] for r in every])) if every else None,
-        "wall_seconds": elapsed,
     }
+    for key in SUMMARY_KEYS:
+        values = [r[key] for r in every if key in r]
+        summary[f"mean_{key}"] = float(np.mean(values)) if values else None
+    summary["mean_seconds_per_scan"] = float(np.mean([r["seconds"] for r in every])) if every else None
+    summary["wall_seconds"] = elapsed
     write_json(out_dir / "summary.json", summary)
     return summary

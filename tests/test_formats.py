@@ -286,10 +286,11 @@ def test_bfm2017_loader(tmp_path, small_model):
         f["shape/model/pcaBasis"] = basis
         f["shape/model/pcaVariance"] = (sd_um / 1000) ** 2
         f["shape/representer/cells"] = small_model.triangles.T
-    mapping = _mapping(tmp_path / "map.toml", [(31, small_model.landmark_ids[30])])
+    six = [30, 36, 39, 42, 45, 48]
+    mapping = _mapping(tmp_path / "map.toml", [(k + 1, small_model.landmark_ids[k]) for k in six])
     m = load_bfm2017(tmp_path / "bfm2017.h5", mapping)
     np.testing.assert_allclose(m.mean, small_model.mean, atol=1e-9)
-    assert m.defined_landmarks.tolist() == [30]
+    assert m.defined_landmarks.tolist() == six
     with h5py.File(tmp_path / "broken.h5", "w") as f:
         f["shape/model/mean"] = mean_um
     with pytest.raises(ValueError, match="missing dataset 'shape/model/pcaBasis'"):

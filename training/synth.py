@@ -199,7 +199,7 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     from joblib import Parallel, delayed
     from tqdm import tqdm
 
-    from .modelspec import model_from_config
+    from d3dmm.model_io import model_from_config
 
     out = Path(out)
     data = config.data
