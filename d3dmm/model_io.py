@@ -70,7 +70,9 @@ def load_model_npz(path):
         Naming the file and field, for a missing or malformed field or an unknown
         format version.
     """
-    return model_from_arrays(NpzReader(path))
+    model = model_from_arrays(NpzReader(path))
+    _check_extent(path, model.mean)
+    return model
 
 
 def model_from_arrays(r, prefix=""):

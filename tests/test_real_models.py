@@ -147,3 +147,11 @@ def test_register_and_train_take_a_bfm_file_with_a_mapping(small_model, tmp_path
     capsys.readouterr()
     assert main(["register", "--data", str(ds), "--out", str(tmp_path / "t3"), "--model", str(tmp_path / "bfm.h5")]) == 2
     assert "needs a landmark mapping file" in capsys.readouterr().err
+
+
+def test_a_model_file_in_metres_is_refused(small_model, tmp_path):
+    m = small_model
+    metres = MorphableModel(m.mean / 1000, m.basis, m.variances / 1e6, m.triangles, m.landmark_ids)
+    save_model_npz(metres, tmp_path / "metres.npz")
+    with pytest.raises(ValueError, match=r"metres.npz: the mean shape is 0.1\d+ units wide .* \(wrong units\?\)"):
+        load_model(tmp_path / "metres.npz")
