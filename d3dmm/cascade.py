@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .canonical import Frame
-from .hog import FEATURES
+from .features import Features
 from .pose import WeakPerspectivePose
 from .render import vertex_normals
 from .rotation import rotvec_to_matrix
@@ -47,14 +47,13 @@ class Cascade:
         Shape coefficients regressed (standard deviations).
     landmarks : (L,) int
         iBUG indices of the model landmarks sampled.
-    stages : list of ((d, n_shape + 6) float32, (n_shape + 6,) float)
-        Per stage, features to parameter update (single precision: reading the
-        matrices is most of a stage's product, and the updates need no more digits).
+    stages : list of LinearRegressor
+        Per stage, features ``(d,)`` to the parameter update ``(n_shape + 6,)``.
     size : int
+        The canonical image's side, px.
     canonical_scale : float, px/mm
-    cell_px, n_cells : int
-    feature_kind : str
-        ``"hog"`` (default) or ``"patches"`` (raw intensity cells, see :mod:`d3dmm.hog`).
+    features : d3dmm.features.Features
+        What is sampled at the projected landmarks (HOG by default), with its own parameters.
     """
 
     n_shape: int
@@ -62,17 +61,11 @@ class Cascade:
     stages: list = field(default_factory=list)
     size: int = 128
     canonical_scale: float = 0.6
-    cell_px: int = 6
-    n_cells: int = 4
-    feature_kind: str = "hog"
-
-    def __post_init__(self):
-        if self.feature_kind not in FEATURES:
-            raise ValueError(f"cascade feature_kind: expected one of {sorted(FEATURES)}, got {self.feature_kind!r}")
+    features: Features = field(default_factory=Features)
 
     def feature_image(self, canonical, compact=False):
-        """The per-image feature source (:class:`d3dmm.hog.HogImage` or ``PatchImage``)."""
-        return FEATURES[self.feature_kind](canonical, compact)
+        """The per-image feature source of a canonical image."""
+        return self.features.source(canonical, compact)
 
     def frame(self, pose):
         """The canonical frame set by an (initial) pose."""
@@ -80,14 +73,12 @@ class Cascade:
         return Frame(a, (self.size / 2 - a * pose.tx, self.size / 2 - a * pose.ty), self.size)
 
     def prepare(self, model):
-        """Per-model constants: landmark vertex ids, the basis rows and the mean's landmark normals."""
-        vid = model.landmark_ids[self.landmarks]
-        if np.any(vid < 0):
+        """Per-model constants: the landmarks' mean, standardised basis rows and normals on the mean."""
+        if np.any(model.landmark_ids[self.landmarks] < 0):
             raise ValueError("cascade: the model does not define every landmark the cascade samples")
-        rows = (3 * vid[:, None] + np.arange(3)).reshape(-1)
-        basis = model.basis[rows, : self.n_shape] * model.std[: self.n_shape]
-        normals = vertex_normals(model.mean, model.triangles)[vid]
-        return model.mean[vid], basis, normals
+        sub = model.landmark_submodel(self.landmarks, self.n_shape)
+        normals = vertex_normals(model.mean, model.triangles)[sub.vertex_ids]
+        return sub.mean, sub.standardised_basis(), normals
 
     def project(self, constants, params):
         """Projected landmarks (L, 2) and visibility (L,) for canonical parameters ``params``."""
@@ -98,10 +89,10 @@ class Cascade:
         visible = normals @ rotation[2] < 0
         return np.exp(p[0]) * (shape @ rotation[:2].T) + p[4:6], visible
 
-    def features(self, hog, constants, params, initial_landmarks):
-        """(d,) float: masked HOG at the projected landmarks, then the initial-landmark residuals."""
+    def sample(self, hog, constants, params, initial_landmarks):
+        """(d,) float: masked features at the projected landmarks, then the initial-landmark residuals."""
         points, visible = self.project(constants, params)
-        d = hog.descriptors(points, self.cell_px, self.n_cells) * visible[:, None]
+        d = self.features.at(hog, points) * visible[:, None]
         residual = (initial_landmarks - points) / self.size
         return np.concatenate([d.reshape(-1), np.nan_to_num(residual).reshape(-1)])
 
@@ -132,9 +123,8 @@ class Cascade:
         lm_c = frame.to_canonical(initial_landmarks)
         params = np.empty((len(self.stages) + 1, self.n_shape + 6))
         params[0] = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])
-        for t, (w, b) in enumerate(self.stages):
-            f = self.features(hog, constants, params[t], lm_c).astype(w.dtype)
-            params[t + 1] = params[t] + f @ w + b
+        for t, stage in enumerate(self.stages):
+            params[t + 1] = params[t] + stage.predict(self.sample(hog, constants, params[t], lm_c))
         return params, frame
 
     def to_image(self, params, frame):

@@ -124,12 +124,7 @@ def _read_image(path):
 
 
 def _cmd_fit(args):
-    import numpy as np
-
-    from .fileio import atomic_path, write_json
     from .fitter import Fitter
-    from .mesh_io import export_mesh
-    from .pts import write_pts
 
     if args.fitter:
         fitter = Fitter.load(args.fitter)
@@ -163,45 +158,13 @@ def _cmd_fit(args):
             else:
                 image = _read_image(path)
             result = fitter.fit(image, box=image_box)
-            export_mesh(stem.with_suffix(".ply"), result.vertices, result.triangles)
-            depth = result.depth_image(image.shape[:2])
-            with atomic_path(stem.with_suffix(".npy")) as tmp:
-                np.save(tmp, depth.astype(np.float32), allow_pickle=False)
-            _write_depth_png(stem.with_name(stem.name + "_depth.png"), depth)
-            lm = result.landmarks
-            write_pts(stem.with_suffix(".pts"), lm[np.isfinite(lm).all(axis=1)])
-            import cv2
-
-            with atomic_path(stem.with_name(stem.name + "_overlay.png")) as tmp:
-                cv2.imwrite(str(tmp), cv2.cvtColor(result.overlay(image), cv2.COLOR_RGB2BGR))
+            result.save(stem, image, info={"image": str(path)})
             yaw, pitch, roll = result.yaw_pitch_roll
-            write_json(stem.with_suffix(".json"), {"image": str(path), "yaw_deg": yaw, "pitch_deg": pitch,
-                                                   "roll_deg": roll, "alpha_mm": result.alpha.tolist(),
-                                                   "pose": result.pose.full_vector.tolist()})
             print(f"{path}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")
         except ValueError as exc:
             failed += 1
             print(f"{path}: error: {exc}", file=sys.stderr)
     return 1 if failed else 0
-
-
-def _write_depth_png(path, depth):
-    """A 16-bit PNG of a depth map and, beside it, the JSON that turns its values back into mm."""
-    import cv2
-    import numpy as np
-
-    from .fileio import atomic_path, write_json
-
-    valid = np.isfinite(depth)
-    lo = float(np.min(depth[valid])) if valid.any() else 0.0
-    hi = float(np.max(depth[valid])) if valid.any() else 1.0
-    scale = max(hi - lo, 1e-6) / 65534.0
-    png = np.zeros(depth.shape, np.uint16)
-    png[valid] = np.rint((depth[valid] - lo) / scale).astype(np.uint16) + 1  # 0 marks no surface
-    with atomic_path(path) as tmp:
-        cv2.imwrite(str(tmp), png)
-    write_json(path.with_suffix(".json"), {"depth_mm": "offset_mm + scale_mm * (value - 1)", "offset_mm": lo,
-                                           "scale_mm": scale, "invalid_value": 0})
 
 
 def _cmd_crossval(args):

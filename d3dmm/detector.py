@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .canonical import box_frame, check_image
-from .hog import HogImage
+from .features import Features
 from .landmarks import N_LANDMARKS
 
 
@@ -21,10 +21,11 @@ class LandmarkDetector:
         The iBUG landmarks it predicts (0-based).
     mean_shape : (L, 2) float
         Start shape in canonical pixels of the box frame.
-    stages : list of ((d, 2L) float, (2L,) float)
-        Per stage, the linear map from HOG features to landmark updates (canonical px).
-    size, margin, cell_px, n_cells : int
-        The canonical frame (``size`` px square, box inset by ``margin``) and HOG cells.
+    stages : list of LinearRegressor
+        Per stage, the map from features to landmark updates ``(2L,)`` (canonical px).
+    size, margin : int
+        The canonical frame: a ``size`` px square, the box inset by ``margin``.
+    features : d3dmm.features.Features
     """
 
     indices: np.ndarray
@@ -32,21 +33,20 @@ class LandmarkDetector:
     stages: list = field(default_factory=list)
     size: int = 96
     margin: int = 16
-    cell_px: int = 6
-    n_cells: int = 4
+    features: Features = field(default_factory=Features)
 
-    def features(self, hog, shape):
-        """(d,) float: HOG at the shape's points (canonical px)."""
-        return hog.descriptors(shape, self.cell_px, self.n_cells).reshape(-1)
+    def sample(self, source, shape):
+        """(d,) float: the features at the shape's points (canonical px)."""
+        return self.features.at(source, shape).reshape(-1)
 
     def run(self, image, box, stages=None):
         """Canonical landmark estimates after each stage: list of (L, 2), first the start."""
         frame = box_frame(box, self.size, self.margin)
-        hog = HogImage(frame.warp(image))
+        source = self.features.source(frame.warp(image))
         shape = self.mean_shape.copy()
         history = [shape.copy()]
-        for w, b in self.stages[: stages if stages is not None else len(self.stages)]:
-            shape = shape + (self.features(hog, shape) @ w + b).reshape(-1, 2)
+        for stage in self.stages[: stages if stages is not None else len(self.stages)]:
+            shape = shape + stage.predict(self.sample(source, shape)).reshape(-1, 2)
             history.append(shape.copy())
         return frame, history
 

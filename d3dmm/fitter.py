@@ -1,107 +1,39 @@
 """The fit-from-image API: ``Fitter.load(path).fit(image)``.
 
 A fitter file is one ``.npz`` (no pickle) with the morphable model (fields prefixed
-``model/``), the landmark detector (``detector/``), the cascade (``cascade/``) and a
-``meta`` JSON string with ``FITTER_FORMAT_VERSION`` and the training config.
+``model/``), the landmark detector (``detector/``: its landmarks, start shape and one
+regressor per stage under ``detector/stageT/``), the cascade (``cascade/``: its
+landmarks and ``cascade/stageT/``) and a ``meta`` JSON string with
+``FITTER_FORMAT_VERSION``, each part's frame, feature parameters and stage kinds, and
+the training config.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
-from functools import cached_property
 
 import numpy as np
 
-from .canonical import check_image, to_gray
+from .canonical import check_image
 from .cascade import Cascade
 from .detector import LandmarkDetector
+from .face_detector import HaarFaceDetector
+from .features import features_from_params
 from .fileio import NpzReader, save_npz
 from .landmarks import N_LANDMARKS
 from .model_io import model_from_arrays, model_to_arrays
 from .posefit import fit_pose
-from .render import MeshRenderer
+from .regressor import regressor_from_arrays
+from .result import FitResult
 
-FITTER_FORMAT_VERSION = 1
+__all__ = ["FITTER_FORMAT_VERSION", "FitResult", "Fitter"]
 
-
-@dataclass(eq=False)
-class FitResult:
-    """One image's fit.
-
-    Attributes
-    ----------
-    alpha : (k,) float, mm
-        Shape coefficients (the cascade's first ``n_shape``, the rest 0).
-    pose : WeakPerspectivePose
-        Image pixels; ``pose.euler`` gives yaw, pitch, roll in degrees.
-    vertices : (n, 3) float
-        The fitted shape in image coordinates: x, y in pixels, z in pixels too (depth
-        scaled by the pose scale, so the mesh is a similarity of the face). Computed
-        on first access (a fit needs only the parameters).
-    landmarks : (68, 2) float, px
-        The model's landmarks projected (NaN where the model defines none).
-    initial_landmarks : (68, 2) float, px
-        The detector's (or the caller's) landmarks the cascade started from.
-    history : list of ((k_c,) float, WeakPerspectivePose)
-        The estimate before the first stage and after each one (computed on first access).
-    triangles : (m, 3) int
-    """
-
-    alpha: np.ndarray
-    pose: object
-    landmarks: np.ndarray
-    initial_landmarks: np.ndarray
-    triangles: np.ndarray
-    shape_fn: object = field(repr=False)  # alpha -> (n, 3) model-frame shape, mm
-    params: np.ndarray = field(repr=False)  # (stages + 1, p) canonical parameters
-    to_image: object = field(repr=False)  # canonical parameters -> (alpha_std, pose)
-
-    @cached_property
-    def vertices(self):
-        rotated = self.shape_fn(self.alpha) @ self.pose.rotation.T
-        s = self.pose.scale
-        return np.column_stack([s * rotated[:, :2] + [self.pose.tx, self.pose.ty], s * rotated[:, 2]])
-
-    @cached_property
-    def history(self):
-        return [self.to_image(p) for p in self.params]
-
-    @property
-    def yaw_pitch_roll(self):
-        return self.pose.euler
-
-    def depth_image(self, shape):
-        """The fitted surface's depth, ``(H, W)`` float in mm (z of the model frame), NaN off the face."""
-        scale = self.pose.scale
-        camera = np.column_stack([self.vertices[:, :2] / scale, self.vertices[:, 2] / scale])
-        return MeshRenderer(camera, self.triangles).render(shape[0], shape[1], scale, shade=False).depth
-
-    def mesh(self):
-        """The fitted shape as a ``trimesh.Trimesh`` in image coordinates (pixels)."""
-        from .mesh_io import to_trimesh
-
-        return to_trimesh(self.vertices, self.triangles)
-
-    def overlay(self, image):
-        """An RGB uint8 picture: the image with the fitted mesh's edges and landmarks drawn on it."""
-        import cv2
-
-        image = np.asarray(image)
-        if image.dtype != np.uint8:
-            image = (np.clip(image, 0, 1) * 255).astype(np.uint8)
-        out = np.ascontiguousarray(np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image[..., :3].copy())
-        pts = np.round(self.vertices[:, :2]).astype(np.int32)
-        for tri in self.triangles[:: max(1, len(self.triangles) // 1500)]:
-            cv2.polylines(out, [pts[tri]], True, (80, 160, 255), 1)
-        for x, y in self.landmarks:
-            if np.isfinite(x):
-                cv2.circle(out, (int(round(x)), int(round(y))), 2, (0, 255, 0), -1)
-        return out
+# 2: stages stored through the regressor interface, feature parameters in the meta.
+FITTER_FORMAT_VERSION = 2
 
 
 class Fitter:
-    """A trained fitter: model, landmark detector and cascade.
+    """A trained fitter: model, face detector, landmark detector and cascade.
 
     Parameters
     ----------
@@ -109,23 +41,19 @@ class Fitter:
     detector : LandmarkDetector
     cascade : Cascade
     meta : dict
+    face_detector : object, optional
+        Anything with ``detect(image) -> list of d3dmm.face_detector.Face``, best first;
+        default OpenCV's Haar cascade (:class:`d3dmm.face_detector.HaarFaceDetector`).
     """
 
-    def __init__(self, model, detector, cascade, meta=None):
+    def __init__(self, model, detector, cascade, meta=None, face_detector=None):
         self.model = model
         self.detector = detector
         self.cascade = cascade
         self.meta = dict(meta or {})
+        self.face_detector = face_detector or HaarFaceDetector()
         self._constants = cascade.prepare(model)
-        k = cascade.n_shape
-        ids = model.landmark_ids[model.defined_landmarks]
-        rows = (3 * ids[:, None] + np.arange(3)).reshape(-1)
-        self._lm_mean = model.mean[ids]
-        self._lm_basis = model.basis[rows, :k] * model.std[:k]
         self._mean_landmarks = model.landmarks()
-
-    def _shape(self, alpha):
-        return self.model.instance(alpha[: self.cascade.n_shape])
 
     # -- fitting ---------------------------------------------------------------
     def initial_pose(self, landmarks):
@@ -145,7 +73,7 @@ class Fitter:
         landmarks : (68, 2) float, optional
             Initial landmarks (NaN where unknown); else the detector runs from ``box``.
         box : (x0, y0, x1, y1), optional
-            Face box in pixels; else OpenCV's bundled Haar face detector finds one.
+            Face box in pixels; else the face detector's best face.
 
         Returns
         -------
@@ -154,28 +82,53 @@ class Fitter:
         image = check_image(image)
         h, w = image.shape[:2]
         if landmarks is None:
-            box = self._box(image) if box is None else _checked_box(box, w, h)
+            box = self.find_face(image) if box is None else _checked_box(box, w, h)
             landmarks = self.detector.detect(image, box)
         else:
-            landmarks = np.asarray(landmarks, dtype=float)
-            if landmarks.shape != (N_LANDMARKS, 2):
-                raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
-            if np.isinf(landmarks).any():
-                raise ValueError("landmarks: infinite values (use NaN for unknown)")
-        pose = self.initial_pose(landmarks)
+            landmarks = _checked_landmarks(landmarks)
+        return self._run(image, np.zeros(self.cascade.n_shape), self.initial_pose(landmarks), landmarks)
+
+    def fit_from(self, image, alpha, pose, landmarks=None):
+        """Fit from a previous estimate (a warm start: the last frame of a video, say).
+
+        Parameters
+        ----------
+        image : (H, W) or (H, W, 3) uint8 or float in [0, 1]
+        alpha : (k,) float, mm
+            Shape coefficients to start from (the cascade's first ``n_shape`` are used).
+        pose : WeakPerspectivePose
+            Image pixels.
+        landmarks : (68, 2) float, optional
+            The landmarks the start stands for (the residual features' anchor); default the
+            start's own projected landmarks.
+
+        Returns
+        -------
+        FitResult
+        """
+        image = check_image(image)
+        k = self.cascade.n_shape
+        alpha = np.asarray(alpha, dtype=float).reshape(-1)
+        if alpha.size > self.model.n_components or not np.all(np.isfinite(alpha)):
+            raise ValueError(f"alpha: expected at most {self.model.n_components} finite values, got {alpha.size}")
+        start = np.zeros(k)
+        start[: min(k, alpha.size)] = alpha[:k] / self.model.std[: min(k, alpha.size)]
+        if landmarks is None:
+            landmarks = FitResult(alpha, pose, self.model, np.full((N_LANDMARKS, 2), np.nan)).landmarks
+        return self._run(image, start, pose, _checked_landmarks(landmarks))
+
+    def _run(self, image, alpha_std, pose, landmarks):
         c = self.cascade
         # The cascade samples its own landmarks (the model's defined ones), in its order.
-        params, frame = c.run_params(self.model, image, np.zeros(c.n_shape), pose, landmarks[c.landmarks],
-                                     self._constants)
-        alpha_std, pose = c.to_image(params[-1], frame)
-        alpha = np.zeros(self.model.n_components)
-        alpha[: len(alpha_std)] = alpha_std * self.model.std[: len(alpha_std)]
-        # Only the landmarks are projected now; the whole shape when asked for.
-        lm_shape = self._lm_mean + (self._lm_basis @ alpha_std).reshape(-1, 3)
-        projected = np.full((N_LANDMARKS, 2), np.nan)
-        projected[self.model.defined_landmarks] = pose.project(lm_shape)
-        return FitResult(alpha, pose, projected, landmarks, self.model.triangles, self._shape, params,
-                         lambda p: c.to_image(p, frame))
+        params, frame = c.run_params(self.model, image, alpha_std, pose, landmarks[c.landmarks], self._constants)
+        std = self.model.std[: c.n_shape]
+        history_alpha = np.zeros((len(params), self.model.n_components))
+        history_pose = np.empty((len(params), 7))
+        for t, p in enumerate(params):
+            a, pose_t = c.to_image(p, frame)
+            history_alpha[t, : c.n_shape] = a * std
+            history_pose[t] = pose_t.full_vector
+        return FitResult(history_alpha[-1], pose_t, self.model, landmarks, history_alpha, history_pose, method="ours")
 
     def fit_many(self, images, landmarks=None, boxes=None):
         """Fit several images; ``landmarks`` and ``boxes`` are per-image lists (or None)."""
@@ -184,64 +137,73 @@ class Fitter:
         boxes = [None] * n if boxes is None else boxes
         return [self.fit(img, lm, bx) for img, lm, bx in zip(images, landmarks, boxes)]
 
-    @staticmethod
-    def _box(image):
-        import cv2
-
-        gray = to_gray(image)
-        cascade = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_default.xml")
-        faces = cascade.detectMultiScale((gray * 255).astype(np.uint8), scaleFactor=1.1, minNeighbors=4)
-        if len(faces) == 0:
-            raise ValueError("image: OpenCV's face detector found no face; pass box= or landmarks=")
-        x, y, bw, bh = max(faces, key=lambda f: f[2] * f[3])
-        return (float(x), float(y), float(x + bw), float(y + bh))
+    def find_face(self, image):
+        """The face detector's best box ``(x0, y0, x1, y1)``; no face is a ``ValueError``."""
+        faces = self.face_detector.detect(image)
+        if not faces:
+            raise ValueError("image: the face detector found no face; pass box= or landmarks=")
+        return faces[0].box
 
     # -- files -------------------------------------------------------------------
     def save(self, path):
         """Write the fitter to one ``.npz``, atomically."""
         arrays = model_to_arrays(self.model, prefix="model/")
-        d = self.detector
+        d, c = self.detector, self.cascade
         arrays["detector/indices"] = d.indices
         arrays["detector/mean_shape"] = d.mean_shape
-        for t, (wt, b) in enumerate(d.stages):
-            arrays[f"detector/w{t}"], arrays[f"detector/b{t}"] = wt, b
-        c = self.cascade
+        for t, stage in enumerate(d.stages):
+            arrays.update(stage.to_arrays(f"detector/stage{t}/"))
         arrays["cascade/landmarks"] = c.landmarks
-        for t, (wt, b) in enumerate(c.stages):
-            arrays[f"cascade/w{t}"], arrays[f"cascade/b{t}"] = wt.astype(np.float32), b
+        for t, stage in enumerate(c.stages):
+            arrays.update(stage.to_arrays(f"cascade/stage{t}/"))
         meta = dict(self.meta, format_version=FITTER_FORMAT_VERSION,
-                    detector={"stages": len(d.stages), "size": d.size, "margin": d.margin, "cell_px": d.cell_px,
-                              "n_cells": d.n_cells},
-                    cascade={"stages": len(c.stages), "n_shape": c.n_shape, "size": c.size,
-                             "canonical_scale": c.canonical_scale, "cell_px": c.cell_px, "n_cells": c.n_cells,
-                             "feature_kind": c.feature_kind})
+                    detector={"stages": [s.kind for s in d.stages], "size": d.size, "margin": d.margin,
+                              "features": d.features.params()},
+                    cascade={"stages": [s.kind for s in c.stages], "n_shape": c.n_shape, "size": c.size,
+                             "canonical_scale": c.canonical_scale, "features": c.features.params()})
         arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
         save_npz(path, arrays)
 
     @classmethod
     def load(cls, path):
-        """Read a fitter file; an unknown format version or a missing field is a clear ``ValueError``."""
+        """Read a fitter file; an unknown format version, a missing field or a stage of the
+        wrong shape is a clear ``ValueError`` naming the file."""
         r = NpzReader(path)
         meta = r.json("meta")
         version = meta.get("format_version") if isinstance(meta, dict) else None
         if version != FITTER_FORMAT_VERSION:
-            raise ValueError(f"{path}: fitter format version {version!r}; this d3dmm reads version {FITTER_FORMAT_VERSION}")
+            raise ValueError(f"{path}: fitter format version {version!r}; this d3dmm reads version "
+                             f"{FITTER_FORMAT_VERSION} (train the fitter again)")
         model = model_from_arrays(r, prefix="model/")
-        dm, cm = meta["detector"], meta["cascade"]
-        detector = LandmarkDetector(
-            r.get("detector/indices", kind="iu", shape=(None,)), r.get("detector/mean_shape", kind="f", shape=(None, 2)),
-            [(r.get(f"detector/w{t}", kind="f", finite=True), r.get(f"detector/b{t}", kind="f", finite=True))
-             for t in range(dm["stages"])],
-            dm["size"], dm["margin"], dm["cell_px"], dm["n_cells"],
-        )
-        stages = [(r.get(f"cascade/w{t}", kind="f", finite=True).astype(np.float32),
-                   r.get(f"cascade/b{t}", kind="f", finite=True)) for t in range(cm["stages"])]
         try:
-            cascade = Cascade(cm["n_shape"], r.get("cascade/landmarks", kind="iu", shape=(None,)), stages, cm["size"],
-                              cm["canonical_scale"], cm["cell_px"], cm["n_cells"], cm.get("feature_kind", "hog"))
-        except ValueError as exc:  # e.g. a feature kind this version does not know
-            raise ValueError(f"{path}: {exc}") from None
+            dm, cm = meta["detector"], meta["cascade"]
+            det_features = features_from_params(dm["features"], f"{path}: meta detector.features")
+            cas_features = features_from_params(cm["features"], f"{path}: meta cascade.features")
+            indices = r.get("detector/indices", kind="iu", shape=(None,))
+            n_det = len(indices)
+            detector = LandmarkDetector(
+                indices, r.get("detector/mean_shape", kind="f", shape=(n_det, 2)),
+                [regressor_from_arrays(kind, r, f"detector/stage{t}/", n_det * det_features.dim, 2 * n_det)
+                 for t, kind in enumerate(dm["stages"])],
+                int(dm["size"]), int(dm["margin"]), det_features,
+            )
+            landmarks = r.get("cascade/landmarks", kind="iu", shape=(None,))
+            n_shape = int(cm["n_shape"])
+            stages = [regressor_from_arrays(kind, r, f"cascade/stage{t}/", len(landmarks) * (cas_features.dim + 2),
+                                            n_shape + 6) for t, kind in enumerate(cm["stages"])]
+            cascade = Cascade(n_shape, landmarks, stages, int(cm["size"]), float(cm["canonical_scale"]), cas_features)
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: meta lacks or mistypes {exc}") from None
         return cls(model, detector, cascade, meta)
+
+
+def _checked_landmarks(landmarks):
+    landmarks = np.asarray(landmarks, dtype=float)
+    if landmarks.shape != (N_LANDMARKS, 2):
+        raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
+    if np.isinf(landmarks).any():
+        raise ValueError("landmarks: infinite values (use NaN for unknown)")
+    return landmarks
 
 
 def _checked_box(box, width, height):

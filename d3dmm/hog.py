@@ -134,5 +134,3 @@ class PatchImage(HogImage):
         d = d - d.mean(axis=1, keepdims=True)
         return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
 
-
-FEATURES = {"hog": HogImage, "patches": PatchImage}

@@ -187,20 +187,35 @@ class MorphableModel:
         (68, 3) float, millimetres, NaN for landmarks the model does not define
         """
         out = np.full((N_LANDMARKS, 3), np.nan)
-        idx = self.defined_landmarks
-        vid = self.landmark_ids[idx]
-        out[idx] = self.mean[vid]
-        if alpha is not None:
-            alpha = self._coefficients(alpha)
-            rows = (3 * vid[:, None] + np.arange(3)).reshape(-1)
-            out[idx] += (self.basis[rows, : alpha.size] @ alpha).reshape(-1, 3)
+        sub = self.landmark_submodel()
+        out[sub.indices] = sub.shape(alpha)
         return out
 
-    def landmark_basis(self, n_components=None):
-        """(3L, k) float: the basis rows of the defined landmarks, in ``defined_landmarks`` order."""
-        vid = self.landmark_ids[self.defined_landmarks]
+    def landmark_submodel(self, indices=None, n_components=None):
+        """The model restricted to some landmarks (default: every defined one).
+
+        Parameters
+        ----------
+        indices : (L,) int, optional
+            iBUG indices (0-based), each defined by the model.
+        n_components : int, optional
+
+        Returns
+        -------
+        Submodel
+        """
+        indices = self.defined_landmarks if indices is None else np.asarray(indices, dtype=np.int64)
+        vid = self.landmark_ids[indices]
+        if np.any(vid < 0):
+            raise ValueError(f"landmarks {indices[vid < 0].tolist()}: the model defines no vertex for them")
+        return self.submodel(vid, n_components, indices=indices)
+
+    def submodel(self, vertex_ids, n_components=None, indices=None):
+        """The shape model of some vertices: their mean and basis rows (see :class:`Submodel`)."""
+        vid = np.asarray(vertex_ids, dtype=np.int64)
         rows = (3 * vid[:, None] + np.arange(3)).reshape(-1)
-        return self.basis[rows, :n_components]
+        return Submodel(vid if indices is None else indices, vid, self.mean[vid], self.basis[rows, :n_components],
+                        self.std[: self.basis.shape[1] if n_components is None else n_components])
 
     def sample_alpha(self, rng, n_components=None):
         """Draw coefficients (mm) from the Gaussian prior, ``(k,)`` or the first ``n_components``."""
@@ -240,3 +255,41 @@ class MorphableModel:
     def vertices_near(self, centres, radius_mm):
         """(n,) bool: vertices of the mean within ``radius_mm`` of any of ``centres`` (c, 3), mm."""
         return vertices_near(self.mean, centres, radius_mm)
+
+
+@dataclass(frozen=True, eq=False)
+class Submodel:
+    """A model's shape restricted to some vertices (its landmarks, say).
+
+    Attributes
+    ----------
+    indices : (L,) int
+        What the rows stand for: iBUG indices for a landmark submodel, else the vertex ids.
+    vertex_ids : (L,) int
+    mean : (L, 3) float, mm
+    basis : (3L, k) float
+        The basis rows, xyz interleaved per vertex.
+    std : (k,) float, mm
+        The components' standard deviations.
+    """
+
+    indices: np.ndarray
+    vertex_ids: np.ndarray
+    mean: np.ndarray
+    basis: np.ndarray
+    std: np.ndarray
+
+    @property
+    def n_components(self):
+        return self.basis.shape[1]
+
+    def shape(self, alpha=None):
+        """(L, 3) float, mm: the vertices for coefficients ``alpha`` (mm; fewer than k: the rest 0)."""
+        if alpha is None:
+            return self.mean.copy()
+        alpha = np.asarray(alpha, dtype=float).reshape(-1)[: self.n_components]
+        return self.mean + (self.basis[:, : alpha.size] @ alpha).reshape(-1, 3)
+
+    def standardised_basis(self):
+        """(3L, k) float: the basis scaled by the standard deviations (mm per standardised unit)."""
+        return self.basis * self.std

@@ -48,8 +48,8 @@ def test_every_stage_lowers_held_out_error_of_what_it_updates(trained):
     fitter, report, _ = trained
     errors = [np.array(e["held_out_per_parameter"]) for e in report["cascade_stage_errors"]]
     assert len(errors) >= 2, "the cascade kept no stage"
-    for (w, b), before, after in zip(fitter.cascade.stages, errors, errors[1:]):
-        updated = np.any(w != 0, axis=0) | (b != 0)
+    for stage, before, after in zip(fitter.cascade.stages, errors, errors[1:]):
+        updated = np.any(stage.w != 0, axis=0) | (stage.b != 0)
         assert updated.any()
         assert np.all(after[updated] < 0.99 * before[updated])
         np.testing.assert_allclose(after[~updated], before[~updated], rtol=1e-12)
@@ -88,11 +88,17 @@ def test_save_load_round_trip(trained, tmp_path):
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(ValueError, match="fitter format version 99"):
         Fitter.load(tmp_path / "bad.npz")
-    meta["format_version"], meta["cascade"]["feature_kind"] = 1, "sift"
+    meta["format_version"], meta["cascade"]["features"]["kind"] = 2, "sift"
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez(tmp_path / "kind.npz", **arrays)
-    with pytest.raises(ValueError, match=r"kind\.npz: cascade feature_kind: expected one of \['hog', 'patches'\], got 'sift'"):
+    with pytest.raises(ValueError, match=r"kind\.npz: meta cascade.features: unknown feature kind 'sift' \(known: hog, patches\)"):
         Fitter.load(tmp_path / "kind.npz")
+    meta["cascade"]["features"]["kind"] = "hog"
+    arrays["meta"] = np.array(json.dumps(meta))
+    arrays["cascade/stage0/w"] = arrays["cascade/stage0/w"][:-1]
+    np.savez(tmp_path / "shape.npz", **arrays)
+    with pytest.raises(ValueError, match=r"shape\.npz: field 'cascade/stage0/w' has shape \(\d+, \d+\), expected"):
+        Fitter.load(tmp_path / "shape.npz")
 
 
 def test_result_outputs(trained):
@@ -174,7 +180,7 @@ def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
     stamp = path.stat().st_mtime_ns
     again = df.default_fitter(progress=False)
     assert path.stat().st_mtime_ns == stamp
-    np.testing.assert_array_equal(first.cascade.stages[0][0], again.cascade.stages[0][0])
+    np.testing.assert_array_equal(first.cascade.stages[0].w, again.cascade.stages[0].w)
     assert again.meta["default_fitter"]["targets"] == "synthetic ground truth"
 
 
@@ -197,14 +203,14 @@ def test_patches_and_the_fixed_updater_train_save_and_load(trained, small_model,
                            features="patches", updater="fixed", min_improvement=-1.0)
     fixed, report = train_fitter(small_model, samples, targets, config, progress=False)
     c = fixed.cascade
-    assert c.feature_kind == "patches" and len(c.stages) == 3
+    assert c.features.kind == "patches" and len(c.stages) == 3
     # One regressor, applied at every stage.
-    assert all(np.array_equal(w, c.stages[0][0]) for w, _ in c.stages)
+    assert all(np.array_equal(stage.w, c.stages[0].w) for stage in c.stages)
     n = len(c.landmarks)
-    assert c.stages[0][0].shape[0] == n * 16 + 2 * n  # 4 x 4 mean grey levels and the landmark residual
+    assert c.stages[0].w.shape[0] == n * 16 + 2 * n  # 4 x 4 mean grey levels and the landmark residual
     fixed.save(tmp_path / "f.npz")
     again = Fitter.load(tmp_path / "f.npz")
-    assert again.cascade.feature_kind == "patches"
+    assert again.cascade.features == c.features
     s = load_sample(sorted((test / "samples").glob("*.npz"))[0])
     a, b = fixed.fit(s.image, landmarks=s.landmarks), again.fit(s.image, landmarks=s.landmarks)
     np.testing.assert_allclose(a.alpha, b.alpha, atol=1e-6)

@@ -57,10 +57,9 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
 
     landmarks, use = _usable(model, landmarks)
     k = model.n_components if n_components is None else min(n_components, model.n_components)
-    vid = model.landmark_ids[use]
-    rows = (3 * vid[:, None] + np.arange(3)).reshape(-1)
-    basis = model.basis[rows, :k].reshape(len(use), 3, k)
-    mean = model.mean[vid]
+    sub = model.landmark_submodel(use, k)
+    basis = sub.basis.reshape(len(use), 3, k)
+    mean = sub.mean
     target = landmarks[use]
     prior = lam / model.variances[:k]
     pose = fit_pose(mean, target)

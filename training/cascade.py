@@ -9,8 +9,11 @@ import numpy as np
 from tqdm import tqdm
 
 from d3dmm.cascade import Cascade, to_canonical_pose
+from d3dmm.features import make_features
+from d3dmm.regressor import LinearRegressor
 
-from .ridge import fit_stage, group_split
+from .regressors import make_learner
+from .ridge import group_split
 
 
 class CascadeTrainer:
@@ -33,12 +36,14 @@ class CascadeTrainer:
     seed : int
     size, canonical_scale, cell_px, n_cells
         The canonical frame and HOG cells (see :class:`d3dmm.cascade.Cascade`).
-    features : {"hog", "patches"}
-        HOG (default) or raw intensity patches at the projected landmarks.
-    updater : {"ridge", "fixed"}
-        An independent ridge per stage (default), or, for comparison, the first stage's
-        regressor applied at every stage (the classic Active Appearance Model update);
-        either stops when a stage helps held-out faces by less than ``min_improvement``.
+    features : str
+        A kind of :data:`d3dmm.features.FEATURES`: HOG (default) or raw intensity patches
+        (``"patches"``) at the projected landmarks.
+    updater : str
+        A learner of :data:`training.regressors.LEARNERS`: an independent ridge per stage
+        (``"ridge"``, default), or, for comparison, the first stage's regressor applied at
+        every stage (``"fixed"``, the classic Active Appearance Model update); either stops
+        when a stage helps held-out faces by less than ``min_improvement``.
     per_parameter : bool
         Each stage chooses lambda per parameter (see :func:`training.ridge.fit_stage`;
         a parameter keeps the stage's common lambda unless its own lowers its held-out
@@ -92,12 +97,12 @@ class CascadeTrainer:
             error, each parameter divided by its spread at the start, on training and
             held-out identities, and per parameter on held-out ones) and ``lambdas_``.
         """
-        if self.updater not in ("ridge", "fixed"):
-            raise ValueError(f"cascade updater: expected 'ridge' or 'fixed', got {self.updater!r}")
+        learner = make_learner(self.updater, lambdas=self.lambdas, per_parameter=self.per_parameter,
+                               tolerance=self.min_improvement, seed=self.seed, dtype=np.float32)
         rng = np.random.default_rng(self.seed)
         k = min(self.n_shape, model.n_components)
-        cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale, self.cell_px, self.n_cells,
-                          self.features)
+        cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale,
+                          make_features(self.features, "[cascade] features", cell_px=self.cell_px, n_cells=self.n_cells))
         constants = cascade.prepare(model)
         # A sample's canonical image is the same at every stage: bin its gradients once
         # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
@@ -118,16 +123,12 @@ class CascadeTrainer:
         chosen = []
         stages = range(self.n_stages)
         for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
-            x = np.array([cascade.features(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
+            x = np.array([cascade.sample(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
                          dtype=np.float32)
             y = goal - current
-            reused = self.updater == "fixed" and bool(cascade.stages)
-            if reused:
-                (w, b), lam = cascade.stages[0], chosen[0]
-            else:
-                w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), scale, seed=self.seed,
-                                         per_target=self.per_parameter, tolerance=self.min_improvement)
-            updated = current + x @ w + b
+            reused = learner.reuses and bool(cascade.stages)
+            stage, lam = learner.learn(x, y, train, held, scale)
+            updated = current + stage.predict(x)
             per_parameter = self.per_parameter and not reused  # a reused regressor stays as it was
             if per_parameter:
                 # A stage updates only the parameters it helps on held-out faces: the pose
@@ -136,12 +137,12 @@ class CascadeTrainer:
                 keep = self._column_errors(updated, goal, scale, held) < (1 - self.min_improvement) * before
                 if not keep.any():
                     break
-                w, b = np.where(keep, w, 0.0), np.where(keep, b, 0.0)
-                updated = current + x @ w + b
+                stage = LinearRegressor(np.where(keep, stage.w, 0.0).astype(np.float32), np.where(keep, stage.b, 0.0))
+                updated = current + stage.predict(x)
             stage_errors = self._errors(updated, goal, scale, train, held)
             if not per_parameter and stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:
                 break  # this stage would not help faces it has not seen
-            cascade.stages.append((w.astype(np.float32), b))
+            cascade.stages.append(stage)
             current = updated
             errors.append(stage_errors)
             chosen.append(np.asarray(lam).tolist())

@@ -6,9 +6,10 @@ import numpy as np
 
 from d3dmm.canonical import box_frame, check_image, landmark_box
 from d3dmm.detector import LandmarkDetector
-from d3dmm.hog import HogImage
+from d3dmm.features import Features
 
-from .ridge import fit_stage, group_split
+from .regressors import RidgeLearner
+from .ridge import group_split
 
 
 def disturb_box(box, rng, scale=0.1, shift=0.1):
@@ -83,17 +84,19 @@ class DetectorTrainer:
         mean_shape = base.mean(axis=0)
         current = np.repeat(mean_shape[None], len(truths), axis=0)
         train, held = group_split(groups, self.held_out_fraction, rng)
-        detector = LandmarkDetector(indices, mean_shape, [], self.size, self.margin, self.cell_px, self.n_cells)
+        detector = LandmarkDetector(indices, mean_shape, [], self.size, self.margin,
+                                    Features(self.cell_px, self.n_cells))
+        learner = RidgeLearner(self.lambdas, seed=self.seed)
         errors = [self._errors(current, truths, train, held)]
         chosen = []
         for _ in range(self.n_stages):
-            x = np.array([detector.features(HogImage(g), c) for g, c in zip(grays, current)])
+            x = np.array([detector.sample(detector.features.source(g), c) for g, c in zip(grays, current)])
             y = (truths - current).reshape(len(truths), -1)
             # Stages learn from the training identities only; the held-out ones choose lambda
             # and report honestly how a stage does on faces it never saw.
-            w, b, lam, _ = fit_stage(x, y, train, held, list(self.lambdas), np.ones(y.shape[1]), seed=self.seed)
-            current = current + (x @ w + b).reshape(current.shape)
-            detector.stages.append((w, b))
+            stage, lam = learner.learn(x, y, train, held, np.ones(y.shape[1]))
+            current = current + stage.predict(x).reshape(current.shape)
+            detector.stages.append(stage)
             chosen.append(lam)
             errors.append(self._errors(current, truths, train, held))
         self.detector_ = detector
