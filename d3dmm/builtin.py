@@ -16,6 +16,7 @@ import numpy as np
 
 from . import procedural
 from .model import MorphableModel
+from .similarity import aligned
 
 GENERATOR_VERSION = 1
 ALBEDO_COMPONENTS = 40
@@ -43,13 +44,8 @@ def _rigid_align(shapes, iterations=3):
     shapes = np.array(shapes, dtype=float)
     for _ in range(iterations):
         reference = shapes.mean(axis=0)
-        ref_c = reference - reference.mean(axis=0)
         for i, shape in enumerate(shapes):
-            centred = shape - shape.mean(axis=0)
-            u, _, vt = np.linalg.svd(centred.T @ ref_c)
-            d = np.sign(np.linalg.det(u @ vt))
-            rotation = u @ np.diag([1.0, 1.0, d]) @ vt
-            shapes[i] = centred @ rotation + reference.mean(axis=0)
+            shapes[i] = aligned(shape, reference)
     return shapes
 
 

@@ -91,10 +91,9 @@ def _cmd_register(args):
 
 def _dataset_model(data_dir):
     """A data set's own model file (its manifest may name another than ``model.npz``)."""
-    from registration.batch import read_manifest
+    from .dataset import Dataset
 
-    model = read_manifest(data_dir).get("model")
-    return Path(data_dir) / (model.get("file", "model.npz") if isinstance(model, dict) else "model.npz")
+    return Dataset(data_dir).model_path
 
 
 def _cmd_train(args):

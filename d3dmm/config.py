@@ -139,7 +139,7 @@ class CascadeConfig:
     min_improvement: float = 0.01
     held_out_fraction: float = 0.2  # identities that choose lambda and stop the cascade
     lambdas: list = field(default_factory=lambda: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0])
-    features: str = "hog"  # "hog", or "patches" (raw intensity cells) for comparison
+    features: str = "hog"  # a kind of d3dmm.features.FEATURES: "hog", or "patches" (raw intensity cells)
     updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
     per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
     detector_stages: int = 4
@@ -153,15 +153,19 @@ class CascadeConfig:
             raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
         if not self.lambdas or any(v <= 0 for v in self.lambdas):
             raise ValueError(f"{where} lambdas: expected positive values, got {self.lambdas}")
-        for key, allowed in (("features", ("hog", "patches")), ("updater", ("ridge", "fixed"))):
-            if getattr(self, key) not in allowed:
-                raise ValueError(f"{where} {key}: expected one of {', '.join(allowed)}, got {getattr(self, key)!r}")
+        from .features import FEATURES
+
+        if self.features not in FEATURES:
+            raise ValueError(f"{where} features: expected one of {', '.join(FEATURES)}, got {self.features!r}")
+        # The updater is checked against training.regressors.LEARNERS where it is learned.
 
 
 @dataclass
 class EvaluationConfig:
     """``[evaluation]``: identity-disjoint cross-validation."""
 
+    # Methods scored, by registry name (training.methods.registry); empty: every one that can run here.
+    methods: list = field(default_factory=list, metadata={"items": str})
     folds: int = 10
     seed: int = 0
     landmark_lambdas: list = field(default_factory=lambda: [1.0, 4.0, 16.0, 64.0, 256.0])  # px^2, chosen per fold
@@ -201,7 +205,7 @@ def _positive(where, key, value, minimum=None):
         raise ValueError(f"{where} {key}: expected a positive value, got {value}")
 
 
-def _coerce(where, key, value, expected):
+def _coerce(where, key, value, expected, items=None):
     if expected is bool:
         if isinstance(value, bool):
             return value
@@ -215,6 +219,10 @@ def _coerce(where, key, value, expected):
         if isinstance(value, str):
             return value
     elif expected is list:
+        if items is str:
+            if isinstance(value, list) and all(isinstance(v, str) for v in value):
+                return list(value)
+            raise ValueError(f"{where} {key}: expected a list of strings, got {value!r}")
         if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
             return [float(v) for v in value]
         raise ValueError(f"{where} {key}: expected a list of numbers, got {value!r}")
@@ -238,7 +246,7 @@ def config_from_dict(data, source="config"):
                 known = ", ".join(keys) or "none yet"
                 raise ValueError(f"{where} unknown key {key!r} (known: {known})")
             expected = type(getattr(section, key))
-            setattr(section, key, _coerce(where, key, value, expected))
+            setattr(section, key, _coerce(where, key, value, expected, keys[key].metadata.get("items")))
     for name in sections:
         getattr(config, name).validate(f"{source}: [{name}]")
     return config

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
+
+from .similarity import similarity
 
 
 def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4, tree=None):
@@ -18,7 +19,7 @@ def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4, tree=N
     Point-to-point ICP with trimming: each iteration matches every source point to its
     closest target point, keeps the ``trim`` fraction of closest matches (the rest are
     where the surfaces do not overlap) and solves for the best rotation (Kabsch, via
-    scipy's ``Rotation.align_vectors``).
+    the project's one :func:`d3dmm.similarity.similarity`).
 
     Parameters
     ----------
@@ -50,11 +51,7 @@ def rigid_icp(source, target, iterations=30, trim=0.9, tolerance_mm=1e-4, tree=N
         moved = source @ rotation.T + translation
         distance, index = tree.query(moved)
         use = np.argpartition(distance, keep - 1)[:keep]
-        a, b = moved[use], target[index[use]]
-        ca, cb = a.mean(axis=0), b.mean(axis=0)
-        step, _ = Rotation.align_vectors(b - cb, a - ca)
-        r = step.as_matrix()
-        t = cb - r @ ca
+        _, r, t = similarity(moved[use], target[index[use]], allow_scale=False)
         rotation, translation = r @ rotation, r @ translation + t
         if np.max(np.linalg.norm(moved @ r.T + t - moved, axis=1)) < tolerance_mm:
             break

@@ -8,7 +8,6 @@ on; ``OUT/summary.json`` gives counts, failures, mean residuals and time.
 
 from __future__ import annotations
 
-import json
 import time
 import traceback
 from contextlib import nullcontext
@@ -19,30 +18,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
+from d3dmm.dataset import guard_settings, read_manifest, target_path
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
 from d3dmm.sample import load_sample
 from d3dmm.targets import Target, save_target
 
 from .register import register
-
-def read_manifest(data_dir):
-    """The data set's manifest; a missing or malformed one is a ``ValueError`` naming it."""
-    path = Path(data_dir) / "manifest.json"
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file (is {data_dir} a d3dmm data set?)") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable manifest ({exc})") from exc
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("samples"), list):
-        raise ValueError(f"{path}: expected an object with a 'samples' list")
-    return manifest
-
-
-def target_path(out, sample_file):
-    return Path(out) / "targets" / Path(sample_file).name
-
 
 def register_one(model_path, sample_path, out_path, config_dict, single_thread=False):
     """Register one sample file and write its target; returns a result record (never raises)."""
@@ -142,15 +124,10 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     fingerprint = model_fingerprint(model)
     config = config or RegistrationConfig()
     config_dict = asdict(config)
-    settings_path = out_dir / "settings.json"
-    settings = {"data": str(data_dir.resolve()), "model": fingerprint, "registration": config_dict}
-    if settings_path.is_file():
-        old = json.loads(settings_path.read_text())
-        if {k: old.get(k) for k in settings} != settings:
-            raise ValueError(f"{settings_path}: {out_dir} holds targets made from other data, model or settings; "
-                             "use a new --out directory")
-    else:
-        write_json(settings_path, {**settings, "model_source": str(model_source or "given")})
+    guard_settings(out_dir / "settings.json", {"data": str(data_dir.resolve()), "model": fingerprint,
+                                               "registration": config_dict, "model_source": str(model_source or "given")},
+                   f"{out_dir} holds targets made from other data, model or settings",
+                   compare=("data", "model", "registration"))
     if model_path != own_path and not model_path.is_file():
         save_model_npz(model, model_path)
     samples = [data_dir / s["file"] for s in manifest["samples"]]

@@ -14,6 +14,7 @@ import numpy as np
 
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.similarity import similarity
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,21 +51,6 @@ class ModelFit:
         )
 
 
-def similarity(source, target, weights=None, allow_scale=True):
-    """Weighted similarity ``(s, R, t)`` moving ``source`` (m, 3) onto ``target`` (m, 3) (Umeyama)."""
-    w = np.ones(len(source)) if weights is None else np.asarray(weights, dtype=float)
-    w = w / w.sum()
-    mu_s, mu_t = w @ source, w @ target
-    cs, ct = source - mu_s, target - mu_t
-    cov = (ct * w[:, None]).T @ cs
-    u, d, vt = np.linalg.svd(cov)
-    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    rotation = u @ sign @ vt
-    var_s = float(w @ np.sum(cs**2, axis=1))
-    scale = float(np.trace(np.diag(d) @ sign) / var_s) if allow_scale else 1.0
-    return scale, rotation, mu_t - scale * rotation @ mu_s
-
-
 def _gram(model, ids, basis, w, k):
     """``B_ids^T W B_ids``. The whole basis is orthonormal (its Gram matrix is I), so when
     most vertices are present once with unit weight, I minus the absent vertices' part
@@ -77,7 +63,7 @@ def _gram(model, ids, basis, w, k):
     if len(unit_ids) <= n // 2 or present.sum() != len(unit_ids):
         return basis.T @ (basis * np.repeat(w, 3)[:, None])
     absent = np.flatnonzero(~present)
-    rest = model.basis[(3 * absent[:, None] + np.arange(3)).reshape(-1), :k]
+    rest = model.submodel(absent, k).basis
     gram = np.eye(k) - rest.T @ rest
     if not unit.all():
         other = basis.reshape(-1, 3, k)[~unit].reshape(-1, k)
@@ -137,9 +123,8 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
         raise ValueError(f"fit_model: need at least 3 target points, got {len(ids)}")
     k = model.n_components if n_components is None else min(n_components, model.n_components)
     w = np.ones(len(ids)) if weights is None else np.asarray(weights, dtype=float)
-    rows = (3 * ids[:, None] + np.arange(3)).reshape(-1)
-    basis = model.basis[rows, :k]
-    mean = model.mean[ids]
+    sub = model.submodel(ids, k)
+    basis, mean = sub.basis, sub.mean
     w3 = np.repeat(w, 3)
     gram = _gram(model, ids, basis, w, k)
     if normals is not None:

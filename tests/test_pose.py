@@ -37,3 +37,33 @@ def test_bad_pose_values():
         WeakPerspectivePose.from_euler(0.0, 0, 0, 0)
     with pytest.raises(ValueError, match="non-finite"):
         WeakPerspectivePose(np.nan)
+
+
+def test_similarity_recovers_a_known_similarity_and_matches_the_closed_form():
+    from scipy.spatial.transform import Rotation
+
+    from d3dmm.similarity import similarity
+
+    rng = np.random.default_rng(7)
+    source = rng.normal(size=(30, 3)) * [40, 50, 20]
+    rotation = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    target = 1.7 * source @ rotation.T + [5.0, -3.0, 900.0]
+    s, r, t = similarity(source, target)
+    assert s == pytest.approx(1.7) and np.allclose(r, rotation) and np.allclose(t, [5.0, -3.0, 900.0])
+    # Noisy and weighted: the same as Umeyama's SVD closed form.
+    noisy = target + rng.normal(size=target.shape)
+    w = rng.uniform(0.5, 2.0, len(source))
+    s, r, t = similarity(source, noisy, w)
+    wn = w / w.sum()
+    ms, mt = wn @ source, wn @ noisy
+    u, d, vt = np.linalg.svd(((noisy - mt) * wn[:, None]).T @ (source - ms))
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    r_ref = u @ sign @ vt
+    s_ref = np.trace(np.diag(d) @ sign) / (wn @ np.sum((source - ms) ** 2, axis=1))
+    assert np.allclose(r, r_ref, atol=1e-10) and s == pytest.approx(s_ref, rel=1e-10)
+    np.testing.assert_allclose(t, mt - s_ref * r_ref @ ms, atol=1e-8)
+    # A mirrored target still gets a proper rotation.
+    _, r, _ = similarity(source, source * [-1, 1, 1], allow_scale=False)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"similarity: expected two \(m, 3\) point sets"):
+        similarity(source[:2], target[:2])

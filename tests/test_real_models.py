@@ -11,29 +11,12 @@ from d3dmm.landmarks import JAW, MIN_LANDMARKS
 from d3dmm.model import MorphableModel
 from d3dmm.model_io import load_model, model_fingerprint, save_model_npz
 from d3dmm.pts import read_pts
+from test_crossval import CONFIG
 
 # As the public Surrey and Basel mappings leave out: the jaw contour but the chin, and the
 # inner mouth corners.
 UNDEFINED = [i for i in JAW if i != 8] + [60, 64]
 
-CONFIG = """
-[model]
-path = "{model}"
-[data]
-identities = 9
-samples_per_identity = 2
-height = 240
-width = 320
-pixels_per_mm = 0.9
-[cascade]
-stages = 2
-augmentations = 2
-detector_stages = 2
-detector_perturbations = 2
-[evaluation]
-folds = 3
-lambda_samples = 4
-"""
 
 
 def _real_like(model):
@@ -56,7 +39,7 @@ def test_the_model_has_50_landmarks_and_no_albedo(real_model_path):
 
 def test_whole_pipeline_on_a_50_landmark_model_without_albedo(real_model_path, tmp_path, capsys):
     config = tmp_path / "c.toml"
-    config.write_text(CONFIG.format(model=real_model_path))
+    config.write_text(CONFIG.replace("[model]\n", f'[model]\npath = "{real_model_path}"\n'))
     cv = tmp_path / "cv"
     assert main(["crossval", "--config", str(config), "--out", str(cv)]) == 0
     results = json.loads((cv / "results.json").read_text())

@@ -225,3 +225,29 @@ def test_batch_on_a_local_dask_cluster(tiny_dataset, tmp_path):
 def test_missing_manifest_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="manifest.json: no such file"):
         register_dataset(tmp_path, tmp_path / "out", progress=False)
+
+
+def test_nicp_steps_can_be_watched_and_stopped(small_model):
+    from registration.register import _ScanFit, nicp_steps, start_fit, usable_landmarks
+    from registration.scan import Matching, Scan
+
+    m = small_model
+    ppm = 2.0
+    pose = WeakPerspectivePose.from_euler(ppm, 8, -4, 2, tx=200, ty=220, depth_offset=800)
+    truth = pose.to_camera(m.instance(m.std[:5]), ppm)
+    points, lm = _scan_of(m, truth, ppm, (440, 400))
+    c = RegistrationConfig(stiffness=[2.0, 0.5], landmark_weight=[1.0, 0.0], iterations_per_level=3)
+    ids, targets = usable_landmarks(m, points, lm)
+    scan, matching = Scan(points, border_px=c.border_px), Matching(10.0, 45.0, reject_border=True, point_to_plane=False)
+    scan_fit = _ScanFit(m, ids, targets, c)
+    fit = start_fit(m, scan, scan_fit, matching, c)
+    before = np.linalg.norm(fit.vertices(m) - truth, axis=1).mean()
+    steps = list(nicp_steps(m, scan, fit, scan_fit, matching, c, ids, targets))
+    assert [(s.level, s.iteration) for s in steps] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    assert [s.diagnostics["stiffness"] for s in steps] == [2.0] * 3 + [0.5] * 3
+    assert np.linalg.norm(steps[-1].vertices - truth, axis=1).mean() < before
+    # Stopped after two steps: nothing more is computed.
+    gen = nicp_steps(m, scan, fit, scan_fit, matching, c, ids, targets)
+    first_two = [next(gen), next(gen)]
+    gen.close()
+    np.testing.assert_array_equal(first_two[1].vertices, steps[1].vertices)

@@ -118,48 +118,88 @@ class CascadeTrainer:
             goal.append(np.concatenate([_pad(a1, k), to_canonical_pose(p1, frame).vector]))
         current, goal = np.array(current), np.array(goal)
         train, held = group_split(groups, self.held_out_fraction, rng)
-        scale = np.maximum((goal - current)[train].std(axis=0), 1e-9)
-        errors = [self._errors(current, goal, scale, train, held)]
-        chosen = []
-        stages = range(self.n_stages)
-        for _ in tqdm(stages, desc="cascade stages", disable=not self.progress):
-            x = np.array([cascade.sample(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
-                         dtype=np.float32)
-            y = goal - current
-            reused = learner.reuses and bool(cascade.stages)
-            stage, lam = learner.learn(x, y, train, held, scale)
-            updated = current + stage.predict(x)
-            per_parameter = self.per_parameter and not reused  # a reused regressor stays as it was
-            if per_parameter:
-                # A stage updates only the parameters it helps on held-out faces: the pose
-                # keeps improving for stages after the shape coefficients have stopped.
-                before = self._column_errors(current, goal, scale, held)
-                keep = self._column_errors(updated, goal, scale, held) < (1 - self.min_improvement) * before
-                if not keep.any():
-                    break
-                stage = LinearRegressor(np.where(keep, stage.w, 0.0).astype(np.float32), np.where(keep, stage.b, 0.0))
-                updated = current + stage.predict(x)
-            stage_errors = self._errors(updated, goal, scale, train, held)
-            if not per_parameter and stage_errors["held_out"] > (1 - self.min_improvement) * errors[-1]["held_out"]:
-                break  # this stage would not help faces it has not seen
-            cascade.stages.append(stage)
-            current = updated
-            errors.append(stage_errors)
-            chosen.append(np.asarray(lam).tolist())
+
+        def features(current):
+            return np.array([cascade.sample(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
+                            dtype=np.float32)
+
+        cascade.stages, self.stage_errors_, self.lambdas_ = learn_stages(
+            features, current, goal, train, held, learner, self.n_stages, self.min_improvement, self.per_parameter,
+            self.progress)
         self.cascade_ = cascade
-        self.stage_errors_ = errors
-        self.lambdas_ = chosen
         return self
 
-    @staticmethod
-    def _column_errors(current, goal, scale, rows):
-        return (((goal - current)[rows] / scale) ** 2).mean(axis=0)
 
-    @staticmethod
-    def _errors(current, goal, scale, train, held):
-        r = ((goal - current) / scale) ** 2
-        return {"train": float(r[train].mean()), "held_out": float(r[held].mean()),
-                "held_out_per_parameter": r[held].mean(axis=0).tolist()}
+def learn_stages(features, current, goal, train, held, learner, n_stages, min_improvement=0.01, per_parameter=True,
+                 progress=False):
+    """Learn a cascade's stages (equations 13-15): each regresses the remaining error from
+    the features at the current estimates, which it then moves.
+
+    Parameters
+    ----------
+    features : callable
+        ``features(current (n, p)) -> (n, d)``: the features at the current estimates.
+    current, goal : (n, p) float
+        Start and target parameters per sample.
+    train, held : (n,) bool
+        Rows that learn, and held-out rows (other identities) that choose lambda and stop.
+    learner : training.regressors.RidgeLearner or another learner
+    n_stages : int
+        At most.
+    min_improvement : float
+        With ``per_parameter``, a stage updates only the parameters whose held-out error it
+        lowers by this fraction, and the cascade stops when it lowers none; else the cascade
+        stops when a stage lowers the mean held-out error by less.
+    per_parameter : bool
+    progress : bool
+
+    Returns
+    -------
+    stages : list of LinearRegressor
+    errors : list of dict
+        The start first, then after each stage: mean squared parameter error, each
+        parameter divided by its spread at the start, on training and held-out rows, and
+        per parameter on held-out ones.
+    lambdas : list
+        The lambda each stage chose (per parameter with ``per_parameter``).
+    """
+    scale = np.maximum((goal - current)[train].std(axis=0), 1e-9)
+    errors = [_errors(current, goal, scale, train, held)]
+    stages, chosen = [], []
+    for _ in tqdm(range(n_stages), desc="cascade stages", disable=not progress):
+        x = features(current)
+        y = goal - current
+        reused = learner.reuses and bool(stages)
+        stage, lam = learner.learn(x, y, train, held, scale, stages)
+        updated = current + stage.predict(x)
+        column_wise = per_parameter and not reused  # a reused regressor stays as it was
+        if column_wise:
+            # A stage updates only the parameters it helps on held-out faces: the pose
+            # keeps improving for stages after the shape coefficients have stopped.
+            before = _column_errors(current, goal, scale, held)
+            keep = _column_errors(updated, goal, scale, held) < (1 - min_improvement) * before
+            if not keep.any():
+                break
+            stage = LinearRegressor(np.where(keep, stage.w, 0.0).astype(stage.w.dtype), np.where(keep, stage.b, 0.0))
+            updated = current + stage.predict(x)
+        stage_errors = _errors(updated, goal, scale, train, held)
+        if not column_wise and stage_errors["held_out"] > (1 - min_improvement) * errors[-1]["held_out"]:
+            break  # this stage would not help faces it has not seen
+        stages.append(stage)
+        current = updated
+        errors.append(stage_errors)
+        chosen.append(np.asarray(lam).tolist())
+    return stages, errors, chosen
+
+
+def _column_errors(current, goal, scale, rows):
+    return (((goal - current)[rows] / scale) ** 2).mean(axis=0)
+
+
+def _errors(current, goal, scale, train, held):
+    r = ((goal - current) / scale) ** 2
+    return {"train": float(r[train].mean()), "held_out": float(r[held].mean()),
+            "held_out_per_parameter": r[held].mean(axis=0).tolist()}
 
 
 def _pad(alpha, k):

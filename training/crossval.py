@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from d3dmm.canonical import landmark_box
+from d3dmm.dataset import Dataset, guard_settings
 from d3dmm.fileio import save_npz, write_json, write_text
 from d3dmm.model_io import load_model_npz
 from d3dmm.pose import WeakPerspectivePose
@@ -25,14 +26,14 @@ from d3dmm.protocol import SampleScorer
 from d3dmm.sample import load_image_and_landmarks, load_sample
 from d3dmm.targets import load_target
 
-from .baselines import landmark_linear_fit, mean_shape_fit
 from .detector import disturb_box
-from .train import TrainingImage, train_fitter
+from .methods.base import Start, TrainingSet, posed
+from .methods.registry import REFERENCE, REGIONS, ordered, resolve
+from .train import TrainingImage, check_updater, train_detector
 
-METHODS = ("ours", "landmark", "eos", "mean_shape", "targets")
-FIGURE_METHODS = ("ours", "landmark")  # whose fits are kept for the Figure-8 panel
-SPLIT_METHODS = ("ours", "landmark")  # whose error is split into shape and pose (two more renders each)
-REGIONS = ("face", "facial_component")
+# Per-sample values a method's summary averages besides the regions.
+SUMMARY_KEYS = ("face_rigid", "facial_component_rigid", "yaw_deg", "pitch_deg", "roll_deg", "scale_rel",
+                "face_true_pose", "face_true_shape")
 
 
 def identity_folds(identities, n_folds, seed):
@@ -52,91 +53,89 @@ def identity_folds(identities, n_folds, seed):
     return np.array([fold_of[i] for i in identities])
 
 
-def _posed(model, sample, alpha, pose):
-    """A fit's vertices ``(n, 3)`` in the sample's camera frame, mm."""
-    return pose.to_camera(model.instance(alpha), sample.pixels_per_mm)
-
-
-def _score(model, scorer, alpha, pose):
-    return scorer.score(_posed(model, scorer.sample, alpha, pose))
-
-
 def _pose_errors(pose, truth):
     yaw, pitch, roll = np.subtract(pose.euler, truth.euler)
     return {"yaw_deg": float(abs(yaw)), "pitch_deg": float(abs(pitch)), "roll_deg": float(abs(roll)),
             "scale_rel": float(abs(pose.scale / truth.scale - 1))}
 
 
-def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None):
+def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None, methods=None):
     """Train on the other folds, test on this one; returns a JSON-serialisable record.
 
-    Samples whose ``fold_of`` is negative are neither trained on nor tested. With
-    ``fits_path``, the test samples' fits by the methods in ``FIGURE_METHODS``
-    (shape coefficients ``(m, k)`` mm, full pose vectors ``(m, 7)``) go to that ``.npz``.
+    Samples whose ``fold_of`` is negative are neither trained on nor tested. Every method
+    of ``methods`` (classes of the registry; default: every one that can run here)
+    learns from the training samples; the fold's landmark detector gives every method
+    the same start on each test sample. With ``fits_path``, the test samples' fits by the
+    methods that go in the figure (shape coefficients ``(m, k)`` mm, full pose vectors
+    ``(m, 7)``) go to that ``.npz``.
     """
+    if methods is None:
+        methods, _ = resolve(config.evaluation.methods)
     train_idx = np.flatnonzero((fold_of != fold) & (fold_of >= 0))  # a negative fold: left out
     test_idx = np.flatnonzero(fold_of == fold)
     # The image and landmarks only, not the 7 MB of depth: thousands of samples, read fast.
     images = [TrainingImage(*load_image_and_landmarks(files[i])) for i in train_idx]
-    fitter, report = train_fitter(model, images, [targets[i] for i in train_idx], config.cascade, progress=False)
-    rng = np.random.default_rng([seed, fold])
     c = config.cascade
-    # The baseline's lambda: the lowest face RMSE on some training samples, from the detector's landmarks.
+    detector, detector_report = train_detector(images, c)
+    rng = np.random.default_rng([seed, fold])
+    # Some training samples, from the detector's landmarks, for the methods that choose
+    # their regularisation by the face RMSE they reach.
     pick = rng.choice(len(images), min(config.evaluation.lambda_samples, len(images)), replace=False)
-    chosen = []
+    selection = []
     for i in pick:
         s = load_sample(files[train_idx[i]])
-        lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-        chosen.append((SampleScorer(model, s), lm))
-    lam_scores = [float(np.mean([_score(model, sc, *landmark_linear_fit(model, lm, lam=lam)).face for sc, lm in chosen]))
-                  for lam in config.evaluation.landmark_lambdas]
-    lam = float(config.evaluation.landmark_lambdas[int(np.argmin(lam_scores))])
-    eos, eos_lam, eos_scores = _eos(model, fitter.cascade.n_shape), None, None
-    if eos is not None:
-        size = images[0].image.shape[:2]
-        eos_scores = [float(np.mean([_score(model, sc, *eos.fit(lm, size, lambda_identity=v)).face for sc, lm in chosen]))
-                      for v in config.evaluation.eos_lambdas]
-        eos_lam = float(config.evaluation.eos_lambdas[int(np.argmin(eos_scores))])
-    del images
-    rows, kept = [], {m: ([], []) for m in FIGURE_METHODS}
+        lm = detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+        selection.append((SampleScorer(model, s), lm))
+    training = TrainingSet(model, images, [targets[i] for i in train_idx], config, detector, detector_report, selection)
+    fitted = [cls(model, config).fit(training) for cls in methods]
+    del images, training
+    rows, kept = [], {m.name: ([], []) for m in fitted if m.in_figure}
     for i in test_idx:
         s = load_sample(files[i])
-        lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+        lm = detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
         fits = {}
-        row = score_sample(model, fitter, s, lm, lam, eos, eos_lam, targets[i], fits_out=fits)
+        row = score_sample(model, fitted, s, lm, targets[i], fits_out=fits)
         row.update(sample=str(files[i]), fold=int(fold), landmarks=np.round(lm, 2).tolist())
         rows.append(row)
-        for m in FIGURE_METHODS:
-            alpha = np.zeros(model.n_components)
-            alpha[: len(fits[m][0])] = fits[m][0]
-            kept[m][0].append(alpha)
-            kept[m][1].append(fits[m][1].full_vector)
+        for name, (alphas, poses) in kept.items():
+            alphas.append(fits[name].alpha)
+            poses.append(fits[name].pose.full_vector)
     if fits_path is not None:
         save_npz(fits_path, {f"{m}/{k}": np.asarray(v) for m, (a, p) in kept.items() for k, v in (("alpha", a), ("pose", p))})
-    return {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
-            "landmark_lambda": lam, "landmark_lambda_scores": lam_scores,
-            "eos_lambda": eos_lam, "eos_lambda_scores": eos_scores,
-            "cascade_stage_errors": report["cascade_stage_errors"], "samples": rows}
+    record = {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
+              "methods": [m.name for m in fitted], "samples": rows}
+    for m in fitted:
+        # What each method learned (lambda_, ...), by the scikit-learn convention of a trailing _.
+        for key, value in vars(m).items():
+            if key.endswith("_") and isinstance(value, (int, float, list, type(None))):
+                record[f"{m.name}_{key.rstrip('_')}"] = value
+        if hasattr(m, "report_"):
+            record["cascade_stage_errors"] = m.report_["cascade_stage_errors"]
+    return record
 
 
-def _eos(model, n_components):
-    """The eos baseline, or None when eos-py is not installed (the ``evaluation`` extra)."""
-    try:
-        from .eos_baseline import EosFitter
-    except ImportError:
-        return None
-    try:
-        return EosFitter(model, n_components)
-    except ImportError:
-        return None
+def bootstrap_ratio(rows, method, region, n, seed, reference=REFERENCE):
+    """95% interval of ``mean(method) / mean(reference)`` over resampled test identities.
 
+    Parameters
+    ----------
+    rows : list of dict
+        Per-sample records with ``identity`` and, per method, the RMSE per region.
+    method, region : str
+    n : int
+        Resamples: each draws as many identities as there are, with replacement, and
+        takes all of their samples.
+    seed : int
 
-def bootstrap_ratio(rows, method, region, n, seed):
-    """95% interval of ``mean(method) / mean(landmark)`` over resampled test identities."""
+    Returns
+    -------
+    [low, high] : list of float
+        The 2.5th and 97.5th percentiles of the resampled ratios.
+    """
     idents = np.array([r["identity"] for r in rows])
     unique = np.unique(idents)
     a = np.array([r[method][region] for r in rows])
-    b = np.array([r["landmark"][region] for r in rows])
+    b = np.array([r[reference][region] for r in rows])
     groups = [np.flatnonzero(idents == u) for u in unique]
     rng = np.random.default_rng(seed)
     ratios = []
@@ -146,55 +145,63 @@ def bootstrap_ratio(rows, method, region, n, seed):
     return [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))]
 
 
-def score_sample(model, fitter, sample, landmarks, lam, eos=None, eos_lam=None, target=None, fits_out=None):
+def score_sample(model, methods, sample, landmarks, target=None, fits_out=None):
     """Every method's fit of one sample from the same initial landmarks, scored by the protocol.
 
     Parameters
     ----------
+    model : MorphableModel
+    methods : list of FittingMethod
+        Fitted already; one with ``needs_target`` is left out when ``target`` is None.
+    sample : Sample
+    landmarks : (68, 2) float, px
+    target : ((k,) float mm, WeakPerspectivePose), optional
+        The sample's registration target.
     fits_out : dict, optional
-        Receives each method's ``(alpha, pose)`` (for figures).
+        Receives each method's :class:`d3dmm.result.FitResult` (for figures).
 
     Returns
     -------
     dict
         Per method: RMSE per region (against the scan and the complete depth), the same
-        after a rigid alignment (``*_rigid``), coverage, and pose errors when the sample
-        has a true pose.
+        after a rigid alignment (``*_rigid``), coverage, its seconds, and pose errors when
+        the sample has a true pose.
     """
-    t0 = time.perf_counter()
-    ours = fitter.fit(sample.image, landmarks=landmarks)
-    seconds = time.perf_counter() - t0
-    fits = {"ours": (ours.alpha, ours.pose), "landmark": landmark_linear_fit(model, landmarks, lam=lam),
-            "mean_shape": mean_shape_fit(model, landmarks)}
-    if target is not None:
-        fits["targets"] = target
-    if eos is not None:
-        fits["eos"] = eos.fit(landmarks, sample.image.shape[:2], lambda_identity=eos_lam)
-    if fits_out is not None:
-        fits_out.update(fits)
     truth = WeakPerspectivePose.from_vector(sample.pose) if sample.pose is not None else None
-    row = {"identity": sample.identity, "ours_seconds": seconds}
+    row = {"identity": sample.identity}
     scorer = SampleScorer(model, sample)
-    for name, (alpha, pose) in fits.items():
-        vertices = _posed(model, sample, alpha, pose)
+    for method in methods:
+        if method.needs_target and target is None:
+            continue
+        start = Start(landmarks, *target) if method.needs_target else Start(landmarks)
+        t0 = time.perf_counter()
+        fit = method.fit_image(sample.image, start)
+        seconds = time.perf_counter() - t0
+        if fits_out is not None:
+            fits_out[method.name] = fit
+        vertices = posed(model, sample, fit.alpha, fit.pose)
         e, rigid = scorer.score(vertices), scorer.score_rigid(vertices)
-        row[name] = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
-                     "facial_component_complete": e.facial_component_complete, "coverage": e.coverage,
-                     "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component}
+        scores = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
+                  "facial_component_complete": e.facial_component_complete, "coverage": e.coverage,
+                  "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component, "seconds": seconds}
         if truth is not None:
-            row[name].update(_pose_errors(pose, truth))
-        if truth is not None and sample.alpha is not None and name in SPLIT_METHODS:
+            scores.update(_pose_errors(fit.pose, truth))
+        if truth is not None and sample.alpha is not None and method.split_error:
             # Where the error comes from: the fitted shape under the true pose, and the
             # true shape under the fitted pose (synthetic data only).
-            row[name]["face_true_pose"] = _score(model, scorer, alpha, truth).face
-            row[name]["face_true_shape"] = _score(model, scorer, sample.alpha, pose).face
+            scores["face_true_pose"] = scorer.score(posed(model, sample, fit.alpha, truth)).face
+            scores["face_true_shape"] = scorer.score(posed(model, sample, sample.alpha, fit.pose)).face
+        row[method.name] = scores
     return row
 
 
 def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
     """Score one trained fitter on a data set with the same protocol (``d3dmm evaluate``).
 
-    The landmark fit uses the lambda the fitter's training chose, when it recorded one,
+    The methods are those of ``[evaluation] methods`` (default: every one that can run
+    here; ``targets`` only with ``targets_dir``). Without a training set, each takes what
+    the fitter knows (:meth:`FittingMethod.from_fitter`): ``ours`` is the fitter; the
+    landmark fit uses the lambda the fitter's training chose, when it recorded one,
     else the middle of ``config.evaluation.landmark_lambdas``; eos likewise.
 
     Returns
@@ -202,84 +209,116 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
     dict
         The summary written to ``OUT/results.json``.
     """
-    from registration.batch import read_manifest
-
     out = Path(out)
-    manifest = read_manifest(data_dir)
+    classes, skipped = resolve(config.evaluation.methods, have_targets=targets_dir is not None)
+    data = Dataset(data_dir, targets_dir)
     model = fitter.model
-    grid, eos_grid = config.evaluation.landmark_lambdas, config.evaluation.eos_lambdas
-    lam = fitter.meta.get("landmark_lambda", grid[len(grid) // 2])
-    eos = _eos(model, fitter.cascade.n_shape)
-    eos_lam = fitter.meta.get("eos_lambda", eos_grid[len(eos_grid) // 2])
+    methods = [cls(model, config).from_fitter(fitter) for cls in classes]
     rng = np.random.default_rng(config.evaluation.seed)
     c = config.cascade
     rows, failures = [], []
-    for entry in tqdm(manifest["samples"], desc="evaluate", unit="sample", disable=not progress):
-        path = Path(data_dir) / entry["file"]
+    for entry in tqdm(data.entries, desc="evaluate", unit="sample", disable=not progress):
+        path = data.sample_path(entry)
         try:
             s = load_sample(path)
             target = None
             if targets_dir is not None:
-                tpath = Path(targets_dir) / "targets" / path.name
+                tpath = data.target_path(entry)
                 if tpath.is_file():
                     t = load_target(tpath)
                     target = (t.alpha, t.pose)
             lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-            row = score_sample(model, fitter, s, lm, lam, eos, eos_lam, target)
+            row = score_sample(model, methods, s, lm, target)
             row["sample"] = str(path)
             rows.append(row)
         except ValueError as exc:
             failures.append({"sample": str(path), "error": str(exc)})
     if not rows:
         raise ValueError(f"{data_dir}: no sample could be scored ({failures[:3]})")
-    if targets_dir is not None and any("targets" not in r for r in rows):
-        rows = [r for r in rows if "targets" in r]
-    result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed)
+    names = [m.name for m in methods]
+    if any(not all(n in r for n in names) for r in rows):
+        rows = [r for r in rows if all(n in r for n in names)]  # the samples every method scored (targets)
+    result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed, names)
+    learned = {f"{m.name}_{k.rstrip('_')}": v for m in methods for k, v in vars(m).items()
+               if k.endswith("_") and isinstance(v, (int, float))}
     write_json(out / "results.json", {"summary": result, "samples": rows, "failures": failures,
-                                      "n_samples": len(rows), "landmark_lambda": lam, "eos_lambda": eos_lam})
-    write_text(out / "report.md", report_markdown(result, f"Evaluation of one fitter: {len(rows)} samples"))
+                                      "n_samples": len(rows), "skipped_methods": skipped, **learned})
+    write_text(out / "report.md", report_markdown(result, f"Evaluation of one fitter: {len(rows)} samples",
+                                                  skipped=skipped))
     return result
 
 
-def summarise(rows, bootstrap=1000, seed=0):
+def methods_of(rows):
+    """The method names scored in per-sample records, in registry order."""
+    return ordered(k for k, v in rows[0].items() if isinstance(v, dict) and "face" in v)
+
+
+def summarise(rows, bootstrap=1000, seed=0, methods=None):
     """Mean RMSE per method and region, and each method's ratio to the landmark-based fit
-    with a bootstrap interval over test identities."""
+    with a bootstrap interval over test identities.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Per-sample records (``results.json`` ``samples``).
+    bootstrap : int
+    seed : int
+    methods : list of str, optional
+        Default: every method the rows score (:func:`methods_of`).
+
+    Returns
+    -------
+    dict
+        Per method: the mean ``face`` and ``facial_component`` RMSE (mm), the means of the
+        other per-sample values present (rigid, pose errors, error split) and, when the
+        landmark-based fit is among them, ``ratio_to_landmark`` and its 95% interval
+        ``ratio_to_landmark_ci95`` per region.
+    """
+    methods = methods_of(rows) if methods is None else list(methods)
     summary = {}
-    methods = [m for m in METHODS if m in rows[0]]
     for m in methods:
         summary[m] = {r: float(np.mean([row[m][r] for row in rows])) for r in REGIONS}
-        for key in ("face_rigid", "facial_component_rigid", "yaw_deg", "pitch_deg", "roll_deg", "scale_rel",
-                    "face_true_pose", "face_true_shape"):
+        for key in SUMMARY_KEYS:
             if key in rows[0][m]:
                 summary[m][key] = float(np.mean([row[m][key] for row in rows]))
-    for m in methods:
-        summary[m]["ratio_to_landmark"] = {r: summary[m][r] / summary["landmark"][r] for r in REGIONS}
-        summary[m]["ratio_to_landmark_ci95"] = {r: bootstrap_ratio(rows, m, r, bootstrap, seed) for r in REGIONS}
+    if REFERENCE in summary:
+        for m in methods:
+            summary[m][f"ratio_to_{REFERENCE}"] = {r: summary[m][r] / summary[REFERENCE][r] for r in REGIONS}
+            summary[m][f"ratio_to_{REFERENCE}_ci95"] = {r: bootstrap_ratio(rows, m, r, bootstrap, seed)
+                                                       for r in REGIONS}
     return summary
 
 
-def report_markdown(summary, title, figures=()):
-    """A table like the paper's Table II, as Markdown, then the rigidly aligned errors and the figures."""
+def report_markdown(summary, title, figures=(), skipped=None):
+    """A table like the paper's Table II, as Markdown, then the rigidly aligned errors and the figures.
+
+    ``skipped`` (method name to reason) adds a line per method of the default left out.
+    """
+    methods = ordered(summary)
+    ratio_key = f"ratio_to_{REFERENCE}"
     lines = [f"# {title}", "",
-             "Mean depth RMSE (mm) against the scan, offset removed; ratio to the landmark-based fit.", "",
+             f"Mean depth RMSE (mm) against the scan, offset removed; ratio to the {REFERENCE}-based fit.", "",
              "| method | facial component | full face | ratio (component) [95% CI] | ratio (face) [95% CI] "
              "| yaw err (deg) | pitch err (deg) |",
              "|---|---|---|---|---|---|---|"]
-    for m in METHODS:
-        if m not in summary:
-            continue
+    for m in methods:
         s = summary[m]
-        ratio, ci = s["ratio_to_landmark"], s["ratio_to_landmark_ci95"]
-        lines.append(f"| {m} | {s['facial_component']:.3f} | {s['face']:.3f} | "
-                     f"{ratio['facial_component']:.3f} [{ci['facial_component'][0]:.2f}, {ci['facial_component'][1]:.2f}] | "
-                     f"{ratio['face']:.3f} [{ci['face'][0]:.2f}, {ci['face'][1]:.2f}] | "
+        if ratio_key in s:
+            ratio, ci = s[ratio_key], s[ratio_key + "_ci95"]
+            ratios = (f"{ratio['facial_component']:.3f} [{ci['facial_component'][0]:.2f}, {ci['facial_component'][1]:.2f}] | "
+                      f"{ratio['face']:.3f} [{ci['face'][0]:.2f}, {ci['face'][1]:.2f}]")
+        else:
+            ratios = "- | -"
+        lines.append(f"| {m} | {s['facial_component']:.3f} | {s['face']:.3f} | {ratios} | "
                      f"{s.get('yaw_deg', float('nan')):.2f} | {s.get('pitch_deg', float('nan')):.2f} |")
-    if all("face_rigid" in summary[m] for m in METHODS if m in summary):
+    for name, why in (skipped or {}).items():
+        lines += ["", f"Skipped {name}: {why}."]
+    if all("face_rigid" in summary[m] for m in methods):
         lines += ["", "After a rigid ICP alignment of each fit to the scan (no scale), which isolates the shape:", "",
                   "| method | facial component | full face |", "|---|---|---|"]
         lines += [f"| {m} | {summary[m]['facial_component_rigid']:.3f} | {summary[m]['face_rigid']:.3f} |"
-                  for m in METHODS if m in summary]
-    split = [m for m in METHODS if m in summary and "face_true_pose" in summary[m]]
+                  for m in methods]
+    split = [m for m in methods if "face_true_pose" in summary[m]]
     if split:
         lines += ["", "Full face, the error split (synthetic ground truth): each method's shape under the "
                   "true pose, and the true shape under each method's pose. The two do not add up: a fit's "
@@ -300,31 +339,25 @@ def crossval(config, out, progress=True):
     dict
         The ``summary`` written to ``results.json``.
     """
-    from registration.batch import register_dataset, read_manifest
+    from registration.batch import register_dataset
 
     from .synth import synthesize
 
+    classes, skipped = resolve(config.evaluation.methods)  # before any work
+    check_updater(config.cascade.updater)
     out = Path(out)
-    settings = {"config": asdict(config)}
-    settings_path = out / "settings.json"
-    if settings_path.is_file():
-        if json.loads(settings_path.read_text()) != json.loads(json.dumps(settings)):
-            raise ValueError(f"{settings_path}: {out} holds a run with other settings; use a new --out directory")
-    else:
-        write_json(settings_path, settings)
+    guard_settings(out / "settings.json", {"config": asdict(config)}, f"{out} holds a run with other settings")
     synthesize(config, out / "data", n_jobs=config.evaluation.register_jobs, progress=progress)
     summary = register_dataset(out / "data", out / "targets", config=config.registration,
                                n_jobs=config.evaluation.register_jobs, progress=progress)
-    manifest = read_manifest(out / "data")
-    model = load_model_npz(out / "data" / "model.npz")
+    data = Dataset(out / "data", out / "targets")
+    model = load_model_npz(data.model_path)
     files, targets, idents = [], [], []
-    for entry in manifest["samples"]:
-        path = out / "targets" / "targets" / Path(entry["file"]).name
-        if path.is_file():
-            t = load_target(path)
-            files.append(out / "data" / entry["file"])
-            targets.append((t.alpha, t.pose))
-            idents.append(entry["identity"])
+    for entry in data.with_targets():
+        t = load_target(data.target_path(entry))
+        files.append(data.sample_path(entry))
+        targets.append((t.alpha, t.pose))
+        idents.append(entry["identity"])
     fold_of = identity_folds(idents, config.evaluation.folds, config.evaluation.seed)
     rows = []
     for fold in tqdm(range(config.evaluation.folds), desc="folds", disable=not progress):
@@ -332,15 +365,20 @@ def crossval(config, out, progress=True):
         if not path.is_file():
             # The fits first: a fold counts as done only once its JSON exists.
             write_json(path, run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed,
-                                      fits_path=out / "folds" / f"fold{fold:02d}_fits.npz"))
+                                      fits_path=out / "folds" / f"fold{fold:02d}_fits.npz", methods=classes))
         rows.extend(json.loads(path.read_text())["samples"])
-    result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed)
+    names = [cls.name for cls in classes]
+    result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed, names)
     from .plots import ced_plots, sample_figure
 
-    figures = ced_plots(rows, out)
-    figures.append(sample_figure(model, rows, out / "folds", out / "samples.png"))
+    figures = ced_plots(rows, out, names)
+    panel = [cls.name for cls in classes if cls.in_figure]
+    if panel:
+        figures.append(sample_figure(model, rows, out / "folds", out / "samples.png", panel))
     write_json(out / "results.json", {"summary": result, "samples": rows, "registration": summary,
-                                      "n_samples": len(rows), "folds": config.evaluation.folds})
+                                      "n_samples": len(rows), "folds": config.evaluation.folds,
+                                      "skipped_methods": skipped})
     write_text(out / "report.md", report_markdown(
-        result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds", figures))
+        result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds", figures,
+        skipped))
     return result

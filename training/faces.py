@@ -18,6 +18,7 @@ from d3dmm import procedural
 from d3dmm.builtin import identity_rng
 from d3dmm.landmarks import BROWS, EYES, MOUTH, NOSTRILS
 from d3dmm.render import vertex_normals
+from d3dmm.similarity import aligned
 
 IDENTITY_STREAM = 1
 DETAIL_FREQUENCIES = 48
@@ -42,14 +43,6 @@ class Identity:
     albedo: np.ndarray
     alpha: np.ndarray
     floor_rms_mm: float
-
-
-def _kabsch(source, target):
-    """Rigidly move ``source`` (n, 3) onto ``target`` (n, 3) (rotation and translation)."""
-    sc, tc = source.mean(axis=0), target.mean(axis=0)
-    u, _, vt = np.linalg.svd((source - sc).T @ (target - tc))
-    d = np.sign(np.linalg.det(u @ vt))
-    return (source - sc) @ (u @ np.diag([1.0, 1.0, d]) @ vt) + tc
 
 
 def detail_relief(points, rng, rms_mm):
@@ -124,7 +117,7 @@ class IdentitySource:
         model = self.model
         if self.procedural:
             params = procedural.draw_parameters(rng)
-            shape = _kabsch(procedural.face_shape(self.template(), params), model.mean)
+            shape = aligned(procedural.face_shape(self.template(), params), model.mean)
             albedo = procedural.face_albedo(self.template(), params)
         else:
             shape = model.instance(model.sample_alpha(rng))

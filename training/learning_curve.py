@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from d3dmm.dataset import Dataset, guard_settings
 from d3dmm.fileio import write_json
 from d3dmm.model_io import load_model_npz
 from d3dmm.targets import load_target
 
-from .crossval import METHODS, REGIONS, run_fold, summarise
+from .crossval import run_fold, summarise
+from .methods.registry import REGIONS, label, ordered, resolve
 
 TEST_FOLD, TRAIN_FOLD, UNUSED = 0, 1, -1
 
@@ -53,41 +55,34 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
     list of dict
         Per size: ``identities`` and the per-method ``summary`` (as ``results.json``'s).
     """
-    from registration.batch import read_manifest, register_dataset
+    from registration.batch import register_dataset
 
     from .synth import synthesize
 
     sizes = check_sizes(sizes)
+    classes, _ = resolve(config.evaluation.methods)  # before any work
     if test_identities < 1:
         raise ValueError(f"learning curve test_identities: expected at least 1, got {test_identities}")
     out = Path(out)
     config = copy.deepcopy(config)
     config.data.identities = sizes[-1] + test_identities
     config.data.samples_per_identity = 1
-    settings = {"config": asdict(config), "test_identities": test_identities}
-    settings_path = out / "settings.json"
-    if settings_path.is_file():
-        # More sizes may be added to a run; other data or test settings may not.
-        if json.loads(settings_path.read_text()) != json.loads(json.dumps(settings)):
-            raise ValueError(f"{settings_path}: {out} holds a learning curve with other settings "
-                             "(the largest size and the test identities fix the data); use a new --out directory")
-    else:
-        write_json(settings_path, settings)
+    # More sizes may be added to a run; other data or test settings may not.
+    guard_settings(out / "settings.json", {"config": asdict(config), "test_identities": test_identities},
+                   f"{out} holds a learning curve with other settings (the largest size and the test identities "
+                   "fix the data)")
     synthesize(config, out / "data", n_jobs=config.evaluation.register_jobs, progress=progress)
     register_dataset(out / "data", out / "targets", config=config.registration,
                      n_jobs=config.evaluation.register_jobs, progress=progress)
-    model = load_model_npz(out / "data" / "model.npz")
-    entries = read_manifest(out / "data")["samples"]
-    idents = sorted({e["identity"] for e in entries})
+    data = Dataset(out / "data", out / "targets")
+    model = load_model_npz(data.model_path)
+    idents = sorted({e["identity"] for e in data.entries})
     test_set = set(idents[-test_identities:])
     files, targets, pool, test = [], [], [], []
-    for entry in entries:
-        path = out / "targets" / "targets" / Path(entry["file"]).name
-        if not path.is_file():
-            continue  # a failed registration is in the targets summary
-        t = load_target(path)
+    for entry in data.with_targets():  # a failed registration is in the targets summary
+        t = load_target(data.target_path(entry))
         (test if entry["identity"] in test_set else pool).append(len(files))
-        files.append(out / "data" / entry["file"])
+        files.append(data.sample_path(entry))
         targets.append((t.alpha, t.pose))
     points = []
     for n in tqdm(sizes, desc="learning curve", disable=not progress):
@@ -98,10 +93,11 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
             fold_of = np.full(len(files), UNUSED)
             fold_of[pool[:n]] = TRAIN_FOLD
             fold_of[test] = TEST_FOLD
-            record = run_fold(model, files, targets, fold_of, TEST_FOLD, config, config.evaluation.seed)
+            record = run_fold(model, files, targets, fold_of, TEST_FOLD, config, config.evaluation.seed,
+                              methods=classes)
             rows = record["samples"]
             write_json(path, {"identities": n, "summary": summarise(rows, config.evaluation.bootstrap,
-                                                                    config.evaluation.seed),
+                                                                    config.evaluation.seed, record["methods"]),
                               "test_samples": len(rows), "cascade_stage_errors": record["cascade_stage_errors"]})
         points.append(json.loads(path.read_text()))
     write_json(out / "learning_curve.json", {"points": points, "test_identities": test_identities})
@@ -111,21 +107,21 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
 
 def plot_learning_curve(points, path):
     """Mean RMSE per method and region against training identities (log x axis), as a PNG."""
-    from .plots import LABELS, _pyplot, _save
+    from .plots import _pyplot, _save
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(REGIONS), figsize=(11, 4))
     n = [p["identities"] for p in points]
+    methods = ordered(points[0]["summary"])
     for ax, region in zip(axes, REGIONS):
-        for m in METHODS:
-            if m in points[0]["summary"]:
-                ax.plot(n, [p["summary"][m][region] for p in points], "o-", label=LABELS.get(m, m))
+        for m in methods:
+            ax.plot(n, [p["summary"][m][region] for p in points], "o-", label=label(m))
         ax.set_xscale("log")
         ax.set_xlabel("training identities (one sample each)")
         ax.set_ylabel(f"mean depth RMSE, {region.replace('_', ' ')} (mm)")
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=8)
-    _save(fig, path)
+    _save(fig, path, methods)
     plt.close(fig)
     return path
 

@@ -11,10 +11,8 @@ from d3dmm.pose import WeakPerspectivePose
 from d3dmm.protocol import SampleScorer
 from d3dmm.sample import load_sample
 
-from .crossval import METHODS, REGIONS, _posed
-
-LABELS = {"ours": "ours (cascade)", "landmark": "landmark-based linear", "eos": "eos-py",
-          "mean_shape": "mean shape", "targets": "registration targets"}
+from .methods.base import posed
+from .methods.registry import REGIONS, label, ordered
 
 
 def _pyplot():
@@ -26,12 +24,13 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path):
+def _save(fig, path, methods=()):
+    # The methods drawn go in the PNG's text too, so a reader (or a test) can tell.
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", metadata={"Description": "methods: " + ", ".join(methods)})
 
 
-def ced_plots(rows, out):
+def ced_plots(rows, out, methods=None):
     """One cumulative error distribution plot per region: the fraction of samples whose
     depth RMSE is at most x, per method.
 
@@ -41,20 +40,24 @@ def ced_plots(rows, out):
         Per-sample records (``results.json`` ``samples``).
     out : path
         Directory; writes ``ced_face.png`` and ``ced_facial_component.png``.
+    methods : list of str, optional
+        Default: every method the rows score.
 
     Returns
     -------
     list of Path
     """
+    from .crossval import methods_of
+
     plt = _pyplot()
     paths = []
-    methods = [m for m in METHODS if m in rows[0]]
+    methods = methods_of(rows) if methods is None else ordered(methods)
     for region in REGIONS:
         fig, ax = plt.subplots(figsize=(5.5, 4))
         top = 0.0
         for m in methods:
             e = np.sort([r[m][region] for r in rows])
-            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=LABELS.get(m, m))
+            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=label(m))
             top = max(top, float(np.percentile(e, 98)))
         ax.set_xlim(0, top * 1.05)
         ax.set_ylim(0, 1)
@@ -64,15 +67,15 @@ def ced_plots(rows, out):
         ax.legend(loc="lower right", fontsize=8)
         ax.set_title(f"CED, {region.replace('_', ' ')}: {len(rows)} samples")
         path = Path(out) / f"ced_{region}.png"
-        _save(fig, path)
+        _save(fig, path, methods)
         plt.close(fig)
         paths.append(path)
     return paths
 
 
-def pick_samples(rows, n=3):
-    """Rows at evenly spread quantiles of our face RMSE (the typical and the harder cases)."""
-    order = np.argsort([r["ours"]["face"] for r in rows])
+def pick_samples(rows, n=3, method="ours"):
+    """Rows at evenly spread quantiles of ``method``'s face RMSE (the typical and the harder cases)."""
+    order = np.argsort([r[method]["face"] for r in rows])
     at = np.linspace(0.2, 0.8, n) if n > 1 else [0.5]
     return [rows[order[int(round(q * (len(rows) - 1)))]] for q in at]
 
@@ -87,9 +90,9 @@ def _fit_of(folds_dir, rows_of_fold, row, method):
     return alpha, WeakPerspectivePose.from_vector(pose)
 
 
-def sample_figure(model, rows, folds_dir, path, n=3):
+def sample_figure(model, rows, folds_dir, path, methods=("landmark", "ours"), n=3):
     """A panel like the paper's Figure 8: per sample, the image with the initial landmarks,
-    the scan's depth, the landmark-based fit's and ours, and both error maps.
+    the scan's depth, each method's fitted depth, and each method's error map.
 
     Parameters
     ----------
@@ -100,27 +103,31 @@ def sample_figure(model, rows, folds_dir, path, n=3):
         Holds ``foldNN_fits.npz`` (written by :func:`training.crossval.run_fold`).
     path : path
         The PNG to write.
+    methods : sequence of str
+        Methods whose fits the fits files keep; the samples are picked by the last one's error.
 
     Returns
     -------
     Path
     """
     plt = _pyplot()
+    methods = list(methods)
     by_fold = {}
     for r in rows:
         by_fold.setdefault(r["fold"], []).append(r)
-    chosen = pick_samples(rows, n)
-    fig, axes = plt.subplots(len(chosen), 6, figsize=(15, 2.8 * len(chosen)), squeeze=False)
-    titles = ["image, initial landmarks", "scan depth", "landmark-based", "ours",
-              "|error| landmark-based", "|error| ours"]
+    chosen = pick_samples(rows, n, methods[-1])
+    columns = 2 + 2 * len(methods)
+    fig, axes = plt.subplots(len(chosen), columns, figsize=(2.5 * columns, 2.8 * len(chosen)), squeeze=False)
+    titles = (["image, initial landmarks", "scan depth"] + [label(m) for m in methods]
+              + [f"|error| {label(m)}" for m in methods])
     for row_axes, r in zip(axes, chosen):
         s = load_sample(r["sample"])
         scorer = SampleScorer(model, s)
         scan = np.where(scorer.face, scorer.scan, np.nan)
         depths, errors = [], []
-        for m in ("landmark", "ours"):
+        for m in methods:
             alpha, pose = _fit_of(folds_dir, by_fold, r, m)
-            depth, offset, _ = scorer.fitted(_posed(model, s, alpha, pose))
+            depth, offset, _ = scorer.fitted(posed(model, s, alpha, pose))
             depths.append(np.where(scorer.face, depth - offset, np.nan))
             errors.append(np.abs(depths[-1] - scan))
         ys, xs = np.nonzero(scorer.face)
@@ -131,18 +138,18 @@ def sample_figure(model, rows, folds_dir, path, n=3):
         row_axes[0].plot(lm[:, 0], lm[:, 1], ".", color="lime", markersize=3)
         row_axes[0].set_xlim(crop[1].start, crop[1].stop)
         row_axes[0].set_ylim(crop[0].stop, crop[0].start)
-        for ax, img in zip(row_axes[1:4], (scan, *depths)):
+        for ax, img in zip(row_axes[1 : 2 + len(methods)], (scan, *depths)):
             ax.imshow(img[crop], cmap="viridis_r", vmin=lo, vmax=hi)
-        for ax, err, m in zip(row_axes[4:], errors, ("landmark", "ours")):
+        for ax, err, m in zip(row_axes[2 + len(methods) :], errors, methods):
             im = ax.imshow(err[crop], cmap="magma", vmin=0, vmax=8)
             ax.set_xlabel(f"RMSE {r[m]['face']:.2f} mm")
-        fig.colorbar(im, ax=row_axes[5], fraction=0.046, label="mm")
+        fig.colorbar(im, ax=row_axes[-1], fraction=0.046, label="mm")
         for ax in row_axes:
             ax.set_xticks([])
             ax.set_yticks([])
     for ax, t in zip(axes[0], titles):
         ax.set_title(t, fontsize=9)
     path = Path(path)
-    _save(fig, path)
+    _save(fig, path, methods)
     plt.close(fig)
     return path

@@ -43,10 +43,20 @@ class RidgeLearner:
         self.tolerance = tolerance
         self.seed = seed
         self.dtype = dtype
-        self.stages_ = []
+        self.lambdas_ = []  # what each learn chose
 
-    def learn(self, x, y, train, held_out, scale):
+    def learn(self, x, y, train, held_out, scale, previous=()):
         """The next stage's regressor from features ``x`` (n, d) to targets ``y`` (n, m).
+
+        Parameters
+        ----------
+        x : (n, d) float
+        y : (n, m) float
+        train, held_out : (n,) bool
+        scale : (m,) float
+            Target spreads (the held-out error is measured in them).
+        previous : list of LinearRegressor
+            The stages kept so far (as kept: a cascade may zero some columns).
 
         Returns
         -------
@@ -56,9 +66,8 @@ class RidgeLearner:
         """
         w, b, lam, _ = fit_stage(x, y, train, held_out, self.lambdas, scale, seed=self.seed,
                                  per_target=self.per_parameter, tolerance=self.tolerance)
-        regressor = LinearRegressor(w.astype(self.dtype), b)
-        self.stages_.append((regressor, lam))
-        return regressor, lam
+        self.lambdas_.append(lam)
+        return LinearRegressor(w.astype(self.dtype), b), lam
 
 
 class FixedLearner(RidgeLearner):
@@ -67,17 +76,22 @@ class FixedLearner(RidgeLearner):
     name = "fixed"
     reuses = True  # after the first stage, the same regressor again
 
-    def learn(self, x, y, train, held_out, scale):
-        if self.stages_:
-            return self.stages_[0]
+    def learn(self, x, y, train, held_out, scale, previous=()):
+        if previous:
+            return previous[0], self.lambdas_[0]
         return super().learn(x, y, train, held_out, scale)
 
 
 LEARNERS = {cls.name: cls for cls in (RidgeLearner, FixedLearner)}
 
 
-def make_learner(name, **params):
-    """A learner by name; an unknown one is a ``ValueError`` naming ``[cascade] updater`` and the known ones."""
+def check_updater(name):
+    """An unknown learner name is a ``ValueError`` naming ``[cascade] updater`` and the known ones."""
     if name not in LEARNERS:
         raise ValueError(f"[cascade] updater: unknown updater {name!r} (known: {', '.join(LEARNERS)})")
+
+
+def make_learner(name, **params):
+    """A learner by name (see :func:`check_updater`)."""
+    check_updater(name)
     return LEARNERS[name](**params)

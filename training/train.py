@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from d3dmm.canonical import landmark_box
 from d3dmm.config import CascadeConfig
+from d3dmm.dataset import Dataset
 from d3dmm.fitter import Fitter
 from d3dmm.posefit import fit_pose
 from d3dmm.sample import load_image_and_landmarks, load_sample
@@ -18,6 +18,7 @@ from d3dmm.targets import load_target
 
 from .cascade import CascadeTrainer
 from .detector import DetectorTrainer, disturb_box
+from .regressors import check_updater
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,14 +47,13 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
     targets : list of ((k,) float mm, WeakPerspectivePose)
     """
     from d3dmm.pose import WeakPerspectivePose
-    from registration.batch import read_manifest
 
-    manifest = read_manifest(data_dir)
+    data = Dataset(data_dir, targets_dir)
     samples, targets = [], []
-    for entry in tqdm(manifest["samples"], desc="load", unit="sample", disable=not progress):
-        file = Path(data_dir) / entry["file"]
+    for entry in tqdm(data.entries, desc="load", unit="sample", disable=not progress):
+        file = data.sample_path(entry)
         if targets_dir is not None:
-            path = Path(targets_dir) / "targets" / Path(entry["file"]).name
+            path = data.target_path(entry)
             if not path.is_file():
                 continue  # registration failed for this sample: it has no target
             t = load_target(path)
@@ -88,8 +88,32 @@ def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shif
     return out
 
 
-def train_fitter(model, samples, targets, config=None, progress=True):
-    """Train the detector and the cascade.
+def train_detector(samples, config=None):
+    """Train the landmark detector on training images and their true landmarks.
+
+    Returns
+    -------
+    detector : LandmarkDetector
+    report : dict
+        ``detector_stage_errors`` and ``detector_lambdas``.
+    """
+    c = config or CascadeConfig()
+    det = DetectorTrainer(c.detector_stages, c.detector_perturbations, tuple(c.lambdas), c.held_out_fraction, c.seed)
+    det.fit([s.image for s in samples], np.array([s.landmarks for s in samples]), [s.identity for s in samples])
+    return det.detector_, {"detector_stage_errors": det.stage_errors_, "detector_lambdas": det.lambdas_}
+
+
+def train_fitter(model, samples, targets, config=None, progress=True, detector=None, detector_report=None):
+    """Train the detector (unless given) and the cascade.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    samples : list of TrainingImage
+    targets : list of ((k,) float mm, WeakPerspectivePose)
+    config : CascadeConfig, optional
+    detector : LandmarkDetector, optional
+        Trained already on ``samples`` (:func:`train_detector`), with its ``detector_report``.
 
     Returns
     -------
@@ -98,12 +122,13 @@ def train_fitter(model, samples, targets, config=None, progress=True):
         Stage errors of both learners, lambdas, counts and seconds.
     """
     c = config or CascadeConfig()
+    check_updater(c.updater)  # before any work
     rng = np.random.default_rng(c.seed)
     t0 = time.perf_counter()
-    det = DetectorTrainer(c.detector_stages, c.detector_perturbations, tuple(c.lambdas), c.held_out_fraction, c.seed)
-    det.fit([s.image for s in samples], np.array([s.landmarks for s in samples]), [s.identity for s in samples])
+    if detector is None:
+        detector, detector_report = train_detector(samples, c)
     t1 = time.perf_counter()
-    starts = initialisations(model, det.detector_, samples, c.augmentations, rng, c.box_scale, c.box_shift)
+    starts = initialisations(model, detector, samples, c.augmentations, rng, c.box_scale, c.box_shift)
     t2 = time.perf_counter()
     k = min(c.shape_components, model.n_components)
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
@@ -119,10 +144,10 @@ def train_fitter(model, samples, targets, config=None, progress=True):
     )
     t3 = time.perf_counter()
     report = {
-        "detector_stage_errors": det.stage_errors_, "detector_lambdas": det.lambdas_,
+        **(detector_report or {}),
         "cascade_stage_errors": trainer.stage_errors_, "cascade_lambdas": trainer.lambdas_,
         "samples": len(samples), "augmented_samples": len(starts),
         "detector_seconds": t1 - t0, "initialisation_seconds": t2 - t1, "cascade_seconds": t3 - t2,
     }
-    fitter = Fitter(model, det.detector_, trainer.cascade_, meta={"config": asdict(c), "training": report})
+    fitter = Fitter(model, detector, trainer.cascade_, meta={"config": asdict(c), "training": report})
     return fitter, report

@@ -1,0 +1,36 @@
+"""``ours``: the discriminative cascade (the paper's method) behind the family's interface."""
+
+from __future__ import annotations
+
+from .base import FittingMethod
+
+
+class CascadeMethod(FittingMethod):
+    """Landmark detector and cascade of regressors (:class:`d3dmm.fitter.Fitter`).
+
+    ``fit`` trains the cascade from the fold's landmark detector (``fitter_``, with the
+    training report in ``report_``); ``fit_image`` runs it from the start's landmarks, or
+    warm-starts from its alpha and pose when the start has them.
+    """
+
+    name = "ours"
+    label = "ours (cascade)"
+    in_figure = True
+    split_error = True
+
+    def fit(self, samples):
+        from ..train import train_fitter
+
+        self.fitter_, self.report_ = train_fitter(self.model, samples.images, samples.targets, self.config.cascade,
+                                                  progress=False, detector=samples.detector,
+                                                  detector_report=samples.detector_report)
+        return self
+
+    def from_fitter(self, fitter):
+        self.fitter_ = fitter
+        return self
+
+    def fit_image(self, image, start):
+        if start.alpha is not None and start.pose is not None:
+            return self.fitter_.fit_from(image, start.alpha, start.pose, start.landmarks)
+        return self.fitter_.fit(image, landmarks=start.landmarks)

@@ -1,0 +1,84 @@
+"""The fitting methods by name: what ``[evaluation] methods`` chooses from.
+
+Adding a method is one module with a :class:`~training.methods.base.FittingMethod`
+subclass and one entry in ``REGISTRY``; the evaluation, its report, the CED plots, the
+sample panel and the bootstrap intervals take it from here. The default is every
+registered method that can run here.
+"""
+
+from __future__ import annotations
+
+from .eos import EosMethod
+from .landmark import LandmarkMethod
+from .mean_shape import MeanShapeMethod
+from .ours import CascadeMethod
+from .targets import TargetsMethod
+
+# The regions every method is scored on (the model's region names).
+REGIONS = ("face", "facial_component")
+# What the ratios in the report are relative to.
+REFERENCE = "landmark"
+
+REGISTRY = {cls.name: cls for cls in (CascadeMethod, LandmarkMethod, EosMethod, MeanShapeMethod, TargetsMethod)}
+
+
+def label(name):
+    """A method's label for figures (its name when it is not registered)."""
+    cls = REGISTRY.get(name)
+    return cls.label if cls is not None and cls.label else name
+
+
+def ordered(names):
+    """``names`` in registry order, unregistered ones after, sorted."""
+    names = set(names)
+    return [n for n in REGISTRY if n in names] + sorted(names - set(REGISTRY))
+
+
+def resolve(names, have_targets=True, where="[evaluation] methods"):
+    """The method classes to score, and those skipped with why.
+
+    Parameters
+    ----------
+    names : list of str
+        Empty: every registered method that can run here.
+    have_targets : bool
+        Whether registration targets exist (a method with ``needs_target`` needs them).
+
+    Returns
+    -------
+    classes : list of type
+    skipped : dict of str to str
+        Methods of the default left out, with the reason.
+
+    Raises
+    ------
+    ValueError
+        For an unknown or repeated name, or a named method that cannot run here.
+    """
+    skipped = {}
+
+    def reason(cls):
+        if cls.needs_target and not have_targets:
+            return "no registration targets were given"
+        return cls.unavailable()
+
+    if not names:
+        classes = []
+        for name, cls in REGISTRY.items():
+            why = reason(cls)
+            if why is None:
+                classes.append(cls)
+            else:
+                skipped[name] = why
+        return classes, skipped
+    classes = []
+    for name in names:
+        if name not in REGISTRY:
+            raise ValueError(f"{where}: unknown method {name!r} (known: {', '.join(REGISTRY)})")
+        if names.count(name) > 1:
+            raise ValueError(f"{where}: method {name!r} is listed twice")
+        why = reason(REGISTRY[name])
+        if why is not None:
+            raise ValueError(f"{where}: method {name!r} cannot run here: {why}")
+        classes.append(REGISTRY[name])
+    return classes, skipped
