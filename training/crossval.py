@@ -28,7 +28,7 @@ from d3dmm.targets import load_target
 
 from .detector import disturb_box
 from .methods.base import Start, TrainingSet, posed
-from .methods.registry import REFERENCE, REGIONS, ordered, resolve
+from .methods.registry import REFERENCE, REGIONS, methods_of, ordered, resolve
 from .train import TrainingImage, check_updater, train_detector
 
 # Per-sample values a method's summary averages besides the regions.
@@ -246,11 +246,6 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
     write_text(out / "report.md", report_markdown(result, f"Evaluation of one fitter: {len(rows)} samples",
                                                   skipped=skipped))
     return result
-
-
-def methods_of(rows):
-    """The method names scored in per-sample records, in registry order."""
-    return ordered(k for k, v in rows[0].items() if isinstance(v, dict) and "face" in v)
 
 
 def summarise(rows, bootstrap=1000, seed=0, methods=None):

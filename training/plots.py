@@ -12,7 +12,7 @@ from d3dmm.protocol import SampleScorer
 from d3dmm.sample import load_sample
 
 from .methods.base import posed
-from .methods.registry import REGIONS, label, ordered
+from .methods.registry import REGIONS, label, methods_of, ordered
 
 
 def _pyplot():
@@ -47,8 +47,6 @@ def ced_plots(rows, out, methods=None):
     -------
     list of Path
     """
-    from .crossval import methods_of
-
     plt = _pyplot()
     paths = []
     methods = methods_of(rows) if methods is None else ordered(methods)

@@ -34,6 +34,11 @@ def ordered(names):
     return [n for n in REGISTRY if n in names] + sorted(names - set(REGISTRY))
 
 
+def methods_of(rows):
+    """The method names scored in per-sample records (``results.json`` ``samples``), in registry order."""
+    return ordered(k for k, v in rows[0].items() if isinstance(v, dict) and "face" in v)
+
+
 def resolve(names, have_targets=True, where="[evaluation] methods"):
     """The method classes to score, and those skipped with why.
 
