@@ -30,13 +30,6 @@ def to_canonical_pose(pose, frame):
                                pose.depth_offset)
 
 
-def to_image_pose(pose, frame):
-    """Inverse of :func:`to_canonical_pose`."""
-    return WeakPerspectivePose(pose.log_scale - np.log(frame.scale), pose.rotvec,
-                               (pose.tx - frame.offset[0]) / frame.scale, (pose.ty - frame.offset[1]) / frame.scale,
-                               pose.depth_offset)
-
-
 @dataclass(eq=False)
 class Cascade:
     """A trained cascade of linear regressors.
@@ -128,5 +121,18 @@ class Cascade:
         return params, frame
 
     def to_image(self, params, frame):
-        """Canonical parameters ``(n_shape + 6,)`` as ``(alpha_std, WeakPerspectivePose)`` in image pixels."""
-        return params[: self.n_shape].copy(), to_image_pose(WeakPerspectivePose.from_vector(params[self.n_shape :]), frame)
+        """Canonical parameters ``(T, n_shape + 6)`` in image pixels (the inverse of :func:`to_canonical_pose`).
+
+        Returns
+        -------
+        alpha_std : (T, n_shape) float
+        poses : (T, 7) float
+            ``WeakPerspectivePose.full_vector`` per row (depth offset 0: weak perspective has none).
+        """
+        params = np.atleast_2d(params)
+        p = params[:, self.n_shape :]
+        poses = np.zeros((len(params), 7))
+        poses[:, 0] = p[:, 0] - np.log(frame.scale)
+        poses[:, 1:4] = p[:, 1:4]
+        poses[:, 4:6] = (p[:, 4:6] - np.asarray(frame.offset)) / frame.scale
+        return params[:, : self.n_shape].copy(), poses

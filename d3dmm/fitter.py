@@ -22,6 +22,7 @@ from .features import features_from_params
 from .fileio import NpzReader, save_npz
 from .landmarks import N_LANDMARKS
 from .model_io import model_from_arrays, model_to_arrays
+from .pose import WeakPerspectivePose
 from .posefit import fit_pose
 from .regressor import regressor_from_arrays
 from .result import FitResult
@@ -121,14 +122,11 @@ class Fitter:
         c = self.cascade
         # The cascade samples its own landmarks (the model's defined ones), in its order.
         params, frame = c.run_params(self.model, image, alpha_std, pose, landmarks[c.landmarks], self._constants)
-        std = self.model.std[: c.n_shape]
+        alpha_std, history_pose = c.to_image(params, frame)
         history_alpha = np.zeros((len(params), self.model.n_components))
-        history_pose = np.empty((len(params), 7))
-        for t, p in enumerate(params):
-            a, pose_t = c.to_image(p, frame)
-            history_alpha[t, : c.n_shape] = a * std
-            history_pose[t] = pose_t.full_vector
-        return FitResult(history_alpha[-1], pose_t, self.model, landmarks, history_alpha, history_pose, method="ours")
+        history_alpha[:, : c.n_shape] = alpha_std * self.model.std[: c.n_shape]
+        return FitResult(history_alpha[-1], WeakPerspectivePose.from_vector(history_pose[-1]), self.model, landmarks,
+                         history_alpha, history_pose, method="ours")
 
     def fit_many(self, images, landmarks=None, boxes=None):
         """Fit several images; ``landmarks`` and ``boxes`` are per-image lists (or None)."""

@@ -230,3 +230,16 @@ def test_a_column_keeps_the_common_lambda_unless_its_own_is_clearly_better():
     np.testing.assert_array_equal(choose_lambdas(errors, lambdas, per_target=True), [10.0, 1.0, 1.0])
     # Column 1's own lambda is 0.5% better, column 2's 5%: only column 2 repays a factorisation.
     np.testing.assert_array_equal(choose_lambdas(errors, lambdas, per_target=True, tolerance=0.01), [10.0, 10.0, 1.0])
+
+
+def test_canonical_parameters_map_back_to_the_image():
+    from d3dmm.cascade import Cascade, to_canonical_pose
+    from d3dmm.pose import WeakPerspectivePose
+
+    cascade = Cascade(3, np.arange(68))
+    pose = WeakPerspectivePose.from_euler(1.7, yaw=20, pitch=-5, roll=8, tx=300, ty=210)
+    frame = cascade.frame(pose)
+    canonical = np.concatenate([[0.5, -1.0, 2.0], to_canonical_pose(pose, frame).vector])
+    alpha_std, poses = cascade.to_image(np.stack([canonical, canonical]), frame)
+    np.testing.assert_allclose(alpha_std, [[0.5, -1.0, 2.0]] * 2)
+    np.testing.assert_allclose(poses, [pose.full_vector] * 2, atol=1e-12)
