@@ -13,7 +13,7 @@ $(PY):
 
 # Non-editable installs go stale when sources change, so the project is installed editable.
 $(STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install -q -e .
+	$(PY) -m pip install -q -e '.[photos]'
 	$(PY) -c "import d3dmm._open3d as o; o.open3d()"
 	touch $@
 

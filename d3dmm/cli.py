@@ -122,8 +122,17 @@ def _read_image(path):
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+# Exit codes of d3dmm fit: 1 a file failed, 3 no face was found in some image (and nothing else failed).
+EXIT_FAILED, EXIT_NO_FACE = 1, 3
+
+
 def _cmd_fit(args):
-    from .fitter import Fitter
+    import numpy as np
+
+    from .fitter import Fitter, NoFaceError
+    from .face_detector import make_face_detector
+    from .landmarker import make_landmarker
+    from .pts import write_pts
 
     if args.fitter:
         fitter = Fitter.load(args.fitter)
@@ -131,24 +140,32 @@ def _cmd_fit(args):
         from training.default_fitter import default_fitter
 
         fitter = default_fitter()
+    if args.face_detector:
+        fitter.face_detector = make_face_detector(args.face_detector)
     box = None
     if args.box:
         box = tuple(float(v) for v in args.box.split(","))
+    for key in ("face", "max_faces"):
+        if getattr(args, key) is not None and getattr(args, key) < (1 if key == "max_faces" else 0):
+            raise ValueError(f"--{key.replace('_', '-')}: expected a count of at least {1 if key == 'max_faces' else 0}")
     out = Path(args.out)
-    failed = 0
+    failed = no_face = 0
+    photo_landmarker = None
     for path in args.images:
         stem = out / Path(path).stem
         try:
             image_box = box
             truth = ""
             if str(path).endswith(".npz"):
-                # A sample file: its image, and a face box from its landmarks.
+                # A sample file: its image, and a face box from its landmarks (the box
+                # convention of the fitter's own landmark detector, its default here).
                 from .canonical import landmark_box
                 from .sample import load_sample
 
                 sample = load_sample(path)
                 image = sample.image
                 image_box = box or landmark_box(sample.landmarks)
+                fitter.landmarker = make_landmarker(args.landmarker or "ours", fitter.detector)
                 if sample.pose is not None:
                     from .pose import WeakPerspectivePose
 
@@ -156,14 +173,36 @@ def _cmd_fit(args):
                     truth = f" (true {t_yaw:.1f} {t_pitch:.1f} {t_roll:.1f})"
             else:
                 image = _read_image(path)
-            result = fitter.fit(image, box=image_box)
-            result.save(stem, image, info={"image": str(path)})
-            yaw, pitch, roll = result.yaw_pitch_roll
-            print(f"{path}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")
+                if photo_landmarker is None:
+                    photo_landmarker = make_landmarker(args.landmarker, fitter.detector)
+                fitter.landmarker = photo_landmarker
+            if image_box is not None:
+                faces = [(None, fitter.fit(image, box=image_box))]
+            else:
+                faces = fitter.fit_faces(image, max_faces=None if args.face is not None else args.max_faces)
+                if args.face is not None:
+                    if args.face >= len(faces):
+                        raise ValueError(f"--face {args.face}: the face detector found {len(faces)} face(s)")
+                    faces = [faces[args.face]]
+            for k, (face, result) in enumerate(faces):
+                name = stem if len(faces) == 1 else stem.with_name(f"{stem.name}_face{k}")
+                info = {"image": str(path), "landmarker": getattr(fitter.landmarker, "name", "?")}
+                if face is not None:
+                    info.update(box=list(face.box), score=face.score,
+                                face_detector=getattr(fitter.face_detector, "name", "?"))
+                result.save(name, image, info=info)
+                detected = result.initial_landmarks
+                write_pts(name.with_name(name.name + "_detected.pts"), detected[np.isfinite(detected).all(axis=1)])
+                yaw, pitch, roll = result.yaw_pitch_roll
+                which = "" if len(faces) == 1 else f" face {k} (score {face.score:.2f})"
+                print(f"{path}{which}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")
+        except NoFaceError as exc:
+            no_face += 1
+            print(f"{path}: {exc}", file=sys.stderr)
         except ValueError as exc:
             failed += 1
             print(f"{path}: error: {exc}", file=sys.stderr)
-    return 1 if failed else 0
+    return EXIT_FAILED if failed else EXIT_NO_FACE if no_face else 0
 
 
 def _cmd_crossval(args):
@@ -243,13 +282,22 @@ def build_parser():
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("fit", help="fit images with a trained fitter",
-                       description="Writes per image: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
-                                   "scale JSON), landmarks (.pts), _overlay.png and a .json with the pose.")
+                       description="Writes per face: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
+                                   "scale JSON), the fitted landmarks (.pts), the landmarker's (_detected.pts), "
+                                   "_overlay.png and a .json with the pose, box and score; several faces get "
+                                   "STEM_face0..., in score order. Exit 1: a file failed; 3: no face found.")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files, or sample .npz files (their landmarks give the box)")
     p.add_argument("--fitter", metavar="PATH",
                    help="a fitter from d3dmm train (default: the built-in model's, built on first use in about a "
                         "minute and cached)")
-    p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: OpenCV's face detector)")
+    p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: every face the face detector finds)")
+    p.add_argument("--face", type=int, metavar="N", help="fit only the N-th face found (0: the best-scoring)")
+    p.add_argument("--max-faces", type=int, dest="max_faces", metavar="K", help="fit at most K faces, best first")
+    p.add_argument("--face-detector", dest="face_detector", choices=("dlib", "haar"),
+                   help="default dlib's HOG detector when installed (the photos extra), else OpenCV's Haar cascade")
+    p.add_argument("--landmarker", choices=("dlib", "ours"),
+                   help="2D landmarks for photos: default dlib's 68-point predictor when installed, else the "
+                        "fitter's own detector (always for sample .npz files)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)
 

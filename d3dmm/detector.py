@@ -28,6 +28,8 @@ class LandmarkDetector:
     features : d3dmm.features.Features
     """
 
+    name = "ours"  # as a landmarker (see d3dmm.landmarker)
+
     indices: np.ndarray
     mean_shape: np.ndarray
     stages: list = field(default_factory=list)

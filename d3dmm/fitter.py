@@ -17,7 +17,7 @@ import numpy as np
 from .canonical import check_image
 from .cascade import Cascade
 from .detector import LandmarkDetector
-from .face_detector import HaarFaceDetector
+from .face_detector import default_face_detector
 from .features import features_from_params
 from .fileio import NpzReader, save_npz
 from .landmarks import N_LANDMARKS
@@ -27,7 +27,11 @@ from .posefit import fit_pose
 from .regressor import regressor_from_arrays
 from .result import FitResult
 
-__all__ = ["FITTER_FORMAT_VERSION", "FitResult", "Fitter"]
+__all__ = ["FITTER_FORMAT_VERSION", "FitResult", "Fitter", "NoFaceError"]
+
+
+class NoFaceError(ValueError):
+    """The face detector found no face in the image."""
 
 # 2: stages stored through the regressor interface, feature parameters in the meta.
 FITTER_FORMAT_VERSION = 2
@@ -44,15 +48,20 @@ class Fitter:
     meta : dict
     face_detector : object, optional
         Anything with ``detect(image) -> list of d3dmm.face_detector.Face``, best first;
-        default OpenCV's Haar cascade (:class:`d3dmm.face_detector.HaarFaceDetector`).
+        default :func:`d3dmm.face_detector.default_face_detector` (dlib's when installed,
+        else OpenCV's Haar cascade).
+    landmarker : object, optional
+        Anything with ``detect(image, box) -> (68, 2)``; default the fitter's own landmark
+        detector (see :mod:`d3dmm.landmarker` for dlib's, which suits photographs).
     """
 
-    def __init__(self, model, detector, cascade, meta=None, face_detector=None):
+    def __init__(self, model, detector, cascade, meta=None, face_detector=None, landmarker=None):
         self.model = model
         self.detector = detector
         self.cascade = cascade
         self.meta = dict(meta or {})
-        self.face_detector = face_detector or HaarFaceDetector()
+        self._face_detector = face_detector
+        self.landmarker = landmarker or detector
         self._constants = cascade.prepare(model)
         self._mean_landmarks = model.landmarks()
 
@@ -74,20 +83,66 @@ class Fitter:
         landmarks : (68, 2) float, optional
             Initial landmarks (NaN where unknown); else the detector runs from ``box``.
         box : (x0, y0, x1, y1), optional
-            Face box in pixels; else the face detector's best face.
+            Face box in pixels, in the landmarker's convention; else the face detector's
+            best-scoring face (:meth:`fit_faces` fits every one).
 
         Returns
         -------
         FitResult
+
+        Raises
+        ------
+        NoFaceError
+            When no box is given and the face detector finds no face.
         """
         image = check_image(image)
         h, w = image.shape[:2]
         if landmarks is None:
-            box = self.find_face(image) if box is None else _checked_box(box, w, h)
-            landmarks = self.detector.detect(image, box)
+            if box is None:
+                return self.fit_faces(image, max_faces=1)[0][1]
+            landmarks = self.landmarker.detect(image, _checked_box(box, w, h))
         else:
             landmarks = _checked_landmarks(landmarks)
         return self._run(image, np.zeros(self.cascade.n_shape), self.initial_pose(landmarks), landmarks)
+
+    def fit_faces(self, image, max_faces=None):
+        """Fit every face the face detector finds, in score order.
+
+        Parameters
+        ----------
+        image : (H, W) or (H, W, 3) uint8 or float in [0, 1]
+        max_faces : int, optional
+            At most this many, the best-scoring first.
+
+        Returns
+        -------
+        list of (d3dmm.face_detector.Face, FitResult)
+            Each fit's ``initial_landmarks`` are the landmarker's points.
+
+        Raises
+        ------
+        NoFaceError
+        """
+        image = check_image(image)
+        faces = self.face_detector.detect(image)
+        if not faces:
+            raise NoFaceError(f"no face found (face detector {getattr(self.face_detector, 'name', '?')})")
+        out = []
+        for face in faces[:max_faces]:
+            landmarks = self.landmarker.detect(image, face.box)
+            out.append((face, self._run(image, np.zeros(self.cascade.n_shape), self.initial_pose(landmarks), landmarks)))
+        return out
+
+    @property
+    def face_detector(self):
+        """The face detector (made on first use: dlib's loads in a few ms, OpenCV's file on demand)."""
+        if self._face_detector is None:
+            self._face_detector = default_face_detector()
+        return self._face_detector
+
+    @face_detector.setter
+    def face_detector(self, detector):
+        self._face_detector = detector
 
     def fit_from(self, image, alpha, pose, landmarks=None):
         """Fit from a previous estimate (a warm start: the last frame of a video, say).
@@ -134,13 +189,6 @@ class Fitter:
         landmarks = [None] * n if landmarks is None else landmarks
         boxes = [None] * n if boxes is None else boxes
         return [self.fit(img, lm, bx) for img, lm, bx in zip(images, landmarks, boxes)]
-
-    def find_face(self, image):
-        """The face detector's best box ``(x0, y0, x1, y1)``; no face is a ``ValueError``."""
-        faces = self.face_detector.detect(image)
-        if not faces:
-            raise ValueError("image: the face detector found no face; pass box= or landmarks=")
-        return faces[0].box
 
     # -- files -------------------------------------------------------------------
     def save(self, path):

@@ -243,3 +243,79 @@ def test_canonical_parameters_map_back_to_the_image():
     alpha_std, poses = cascade.to_image(np.stack([canonical, canonical]), frame)
     np.testing.assert_allclose(alpha_std, [[0.5, -1.0, 2.0]] * 2)
     np.testing.assert_allclose(poses, [pose.full_vector] * 2, atol=1e-12)
+
+
+class _TwoFaces:
+    """A face detector that reports two boxes round the true face, the second one worse."""
+
+    name = "two"
+
+    def __init__(self, box):
+        self.box = box
+
+    def detect(self, image):
+        from d3dmm.face_detector import Face
+
+        x0, y0, x1, y1 = self.box
+        return [Face((x0 + 2, y0 + 2, x1 + 2, y1 + 2), 0.5), Face(self.box, 0.9)][::-1]
+
+
+def test_every_face_found_is_fitted_in_score_order(trained, tmp_path, capsys):
+    import cv2
+
+    from d3dmm.cli import EXIT_NO_FACE, main
+    from d3dmm.fitter import NoFaceError
+    from d3dmm.pts import read_pts
+
+    fitter, _, test = trained
+    fitter = Fitter(fitter.model, fitter.detector, fitter.cascade, fitter.meta)  # not the shared one's detector
+    s = load_sample(test / "samples" / "000000.npz")
+    fitter.face_detector = _TwoFaces(landmark_box(s.landmarks))
+    faces = fitter.fit_faces(s.image)
+    assert [f.score for f, _ in faces] == [0.9, 0.5]
+    np.testing.assert_allclose(fitter.fit(s.image).alpha, faces[0][1].alpha)
+    assert len(fitter.fit_faces(s.image, max_faces=1)) == 1
+
+    class NoFaces:
+        name = "none"
+
+        def detect(self, image):
+            return []
+
+    fitter.face_detector = NoFaces()
+    with pytest.raises(NoFaceError, match="no face found"):
+        fitter.fit(s.image)
+    # The command line: a photo with no face exits with its own code, the others are fitted.
+    fitter.save(tmp_path / "f.npz")
+    cv2.imwrite(str(tmp_path / "blank.png"), np.full((200, 240, 3), 128, np.uint8))
+    cv2.imwrite(str(tmp_path / "render.png"), cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR))
+    code = main(["fit", str(tmp_path / "blank.png"), str(test / "samples" / "000001.npz"), "--fitter",
+                 str(tmp_path / "f.npz"), "--face-detector", "haar", "--out", str(tmp_path / "out")])
+    assert code == EXIT_NO_FACE == 3
+    assert "blank.png: no face found (face detector haar)" in capsys.readouterr().err
+    assert (tmp_path / "out" / "000001.json").is_file() and not (tmp_path / "out" / "blank.json").exists()
+    record = json.loads((tmp_path / "out" / "000001.json").read_text())
+    assert record["landmarker"] == "ours" and read_pts(tmp_path / "out" / "000001_detected.pts").shape == (68, 2)
+    assert main(["fit", str(tmp_path / "render.png"), "--fitter", str(tmp_path / "f.npz"), "--face", "-1",
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "--face: expected a count of at least 0" in capsys.readouterr().err
+
+
+def test_dlib_detector_and_landmarker_on_a_photo():
+    pytest.importorskip("dlib")
+    pytest.importorskip("face_recognition_models")
+    from skimage import data
+
+    from d3dmm.face_detector import DlibFaceDetector
+    from d3dmm.landmarker import DlibLandmarker
+
+    photo = data.astronaut()  # a portrait shipped with scikit-image
+    faces = DlibFaceDetector().detect(photo)
+    assert faces and faces[0].score > 1.0
+    x0, y0, x1, y1 = faces[0].box
+    assert 150 < (x0 + x1) / 2 < 300 and 60 < (y0 + y1) / 2 < 200  # her face, not the flag or the suit
+    points = DlibLandmarker().detect(photo, faces[0].box)
+    assert points.shape == (68, 2)
+    eyes = points[36:48].mean(axis=0)
+    assert x0 < eyes[0] < x1 and y0 < eyes[1] < (y0 + y1) / 2 + 10
+    assert DlibFaceDetector().detect(data.chelsea()) == []  # a cat
