@@ -72,7 +72,7 @@ def main():
     from threadpoolctl import threadpool_limits
 
     from d3dmm.builtin import cache_dir
-    from d3dmm.cli import _read_image
+    from d3dmm.image_io import read_image as _read_image
     from d3dmm.fitter import NoFaceError
     from d3dmm.landmarker import default_landmarker
     from training.default_fitter import default_fitter

@@ -113,15 +113,6 @@ def _cmd_train(args):
     return 0
 
 
-def _read_image(path):
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"{path}: not a readable image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 # Exit codes of d3dmm fit: 1 a file failed, 3 no face was found in some image (and nothing else failed).
 EXIT_FAILED, EXIT_NO_FACE = 1, 3
 
@@ -129,8 +120,9 @@ EXIT_FAILED, EXIT_NO_FACE = 1, 3
 def _cmd_fit(args):
     import numpy as np
 
-    from .fitter import Fitter, NoFaceError
     from .face_detector import make_face_detector
+    from .fitter import Fitter, NoFaceError
+    from .image_io import read_image
     from .landmarker import make_landmarker
     from .pts import write_pts
 
@@ -172,7 +164,7 @@ def _cmd_fit(args):
                     t_yaw, t_pitch, t_roll = WeakPerspectivePose.from_vector(sample.pose).euler
                     truth = f" (true {t_yaw:.1f} {t_pitch:.1f} {t_roll:.1f})"
             else:
-                image = _read_image(path)
+                image = read_image(path, args.max_pixels)
                 if photo_landmarker is None:
                     photo_landmarker = make_landmarker(args.landmarker, fitter.detector)
                 fitter.landmarker = photo_landmarker
@@ -199,7 +191,7 @@ def _cmd_fit(args):
         except NoFaceError as exc:
             no_face += 1
             print(f"{path}: {exc}", file=sys.stderr)
-        except ValueError as exc:
+        except (ValueError, OSError) as exc:  # one bad file must not stop the batch
             failed += 1
             print(f"{path}: error: {exc}", file=sys.stderr)
     return EXIT_FAILED if failed else EXIT_NO_FACE if no_face else 0
@@ -298,6 +290,8 @@ def build_parser():
     p.add_argument("--landmarker", choices=("dlib", "ours"),
                    help="2D landmarks for photos: default dlib's 68-point predictor when installed, else the "
                         "fitter's own detector (always for sample .npz files)")
+    p.add_argument("--max-pixels", type=int, dest="max_pixels", default=100_000_000, metavar="N",
+                   help="refuse images declaring more pixels than this, read from the header (default 1e8)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)
 
