@@ -114,21 +114,52 @@ class FitResult:
 
         return to_trimesh(self.vertices, self.triangles)
 
-    def overlay(self, image):
-        """An RGB uint8 picture: the image with the fitted mesh's edges and landmarks drawn on it."""
+    def overlay(self, image, opacity=0.6, frontal=True):
+        """A picture to show: the photo with the fitted mesh shaded and blended over it and the
+        landmarks on top, and beside it the fitted shape rendered frontally.
+
+        Parameters
+        ----------
+        image : (H, W) or (H, W, 3), uint8 or float in [0, 1]
+        opacity : float in [0, 1]
+            Of the shaded mesh over the photo.
+        frontal : bool
+            Add the frontal view (an ``H x H`` panel on the right).
+
+        Returns
+        -------
+        (H, W + H, 3) uint8 RGB, or (H, W, 3) without the frontal view
+        """
         import cv2
+
+        from .render import MeshRenderer
 
         image = np.asarray(image)
         if image.dtype != np.uint8:
             image = (np.clip(image, 0, 1) * 255).astype(np.uint8)
         out = np.ascontiguousarray(np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image[..., :3].copy())
-        pts = np.round(self.vertices[:, :2]).astype(np.int32)
-        for tri in self.triangles[:: max(1, len(self.triangles) // 1500)]:
-            cv2.polylines(out, [pts[tri]], True, (80, 160, 255), 1)
+        h, w = out.shape[:2]
+        scale = self.pose.scale
+        # The mesh in the photo's camera: x, y in mm at the pose's own px/mm, so pixels match.
+        camera = self.vertices / scale
+        shaded = MeshRenderer(camera, self.triangles).render(h, w, scale)
+        flat = out.reshape(-1, 3)
+        mesh = 255.0 * np.asarray(shaded.hit_colour) * np.array([1.0, 0.85, 0.75])  # a warm grey, 3DDFA-like
+        flat[shaded.pixels] = np.clip((1 - opacity) * flat[shaded.pixels] + opacity * mesh, 0, 255).astype(np.uint8)
+        radius = max(1, round(min(h, w) / 300))
         for x, y in self.landmarks:
             if np.isfinite(x):
-                cv2.circle(out, (int(round(x)), int(round(y))), 2, (0, 255, 0), -1)
-        return out
+                cv2.circle(out, (int(round(x)), int(round(y))), radius, (0, 255, 0), -1)
+        if not frontal:
+            return out
+        shape = self.model.instance(self.alpha)
+        ppm = 0.8 * h / max(np.ptp(shape[:, 1]), np.ptp(shape[:, 0]), 1e-6)
+        centre = (shape.max(axis=0) + shape.min(axis=0)) / 2
+        front = (shape - centre) * [1.0, 1.0, 1.0] + [h / 2 / ppm, h / 2 / ppm, 1000.0]
+        view = MeshRenderer(front, self.triangles).render(h, h, ppm)
+        panel = np.full((h * h, 3), 255, np.uint8)
+        panel[view.pixels] = (255 * np.asarray(view.hit_colour)).astype(np.uint8)
+        return np.concatenate([out, panel.reshape(h, h, 3)], axis=1)
 
     # -- files -----------------------------------------------------------------
     def save(self, stem, image=None, info=None):

@@ -108,7 +108,13 @@ def test_result_outputs(trained):
     depth = r.depth_image(s.image.shape[:2])
     assert np.isfinite(depth).sum() > 1000
     assert r.mesh().vertices.shape == (fitter.model.n_vertices, 3)
-    assert r.overlay(s.image).shape == s.image.shape
+    h, w = s.image.shape[:2]
+    picture = r.overlay(s.image)
+    assert picture.shape == (h, w + h, 3) and r.overlay(s.image, frontal=False).shape == (h, w, 3)
+    # The mesh is blended over the face: the pixels under it changed, the corners did not.
+    face = r.depth_image((h, w))
+    changed = np.any(picture[:, :w] != s.image, axis=2)
+    assert changed[np.isfinite(face)].mean() > 0.9 and not changed[:5, :5].any()
     assert len(r.history) == len(fitter.cascade.stages) + 1
     # Grey and float images are converted, not refused.
     grey = s.image.mean(axis=2) / 255.0
