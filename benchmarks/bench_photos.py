@@ -7,9 +7,11 @@ the benchmark says so and exits 0 with ``{"skipped": ...}``. Per image: whether 
 annotated face is among those fitted (a fitted face whose landmarker points lie within
 0.25 outer-eye-corner distances of the annotation, on average), the landmarker's NME and
 the fit's (mean 68-point error over the distance of points 36 and 45, over the points
-the model defines), eos-py's NME fitted to the same landmarker points (when installed),
-and the time per face with detection. A photo without a face (scikit-image's cat) must
-give no face. Prints one JSON line.
+the model defines), the landmark-based fit's and eos-py's NME from the same landmarker
+points (eos when installed), and the time per face with detection. A photo without a
+face (scikit-image's cat) must give no face. The face detectors are compared side by
+side: annotated faces found, false positives in three photos without a face
+(scikit-image's cat, coffee and rocket) and time on the full-HD photo. Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -57,6 +59,37 @@ def annotation(folder, name):
         data = json.loads((folder / "lenna.ljson").read_text())
         return np.array(data["groups"]["LJSON"]["landmarks"]["points"], dtype=float)[:, ::-1]
     return read_pts(folder / f"{name}.pts")
+
+
+def covers(box, truth):
+    """Whether a face box is the annotated face: its centre inside the landmarks' box, its
+    size within half to twice theirs."""
+    lo, hi = truth.min(axis=0), truth.max(axis=0)
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    ratio = (box[2] - box[0]) / max(hi[0] - lo[0], 1e-6)
+    return bool(lo[0] <= cx <= hi[0] and lo[1] <= cy <= hi[1] and 0.5 <= ratio <= 2.0)
+
+
+def compare_detectors(folder, photos, no_face):
+    """Per face detector: annotated faces found, false positives in photos without a face,
+    and milliseconds on the full-HD photo (one core)."""
+    from d3dmm.face_detector import FACE_DETECTORS, make_face_detector
+
+    out = {}
+    for name in FACE_DETECTORS:
+        try:
+            detector = make_face_detector(name)
+        except ValueError as exc:
+            out[name] = {"skipped": str(exc)}
+            continue
+        found = {k: any(covers(f.box, annotation(folder, k)) for f in detector.detect(img)) for k, img in photos.items()}
+        false = sum(len(detector.detect(img)) for img in no_face)
+        detector.detect(photos["breakingbad"])
+        t0 = time.perf_counter()
+        detector.detect(photos["breakingbad"])
+        out[name] = {"annotated_found": f"{sum(found.values())}/{len(found)}", "missed": [k for k, v in found.items() if not v],
+                     "false_positives_no_face_photos": false, "ms_1080p": round(1000 * (time.perf_counter() - t0), 1)}
+    return out
 
 
 def nme(points, truth):
@@ -121,6 +154,8 @@ def main():
             out["images"][name] = record
         from skimage import data
 
+        photos = {name: _read_image(folder / file) for name, file in PHOTOS.items()}
+        out["face_detectors"] = compare_detectors(folder, photos, [data.chelsea(), data.coffee(), data.rocket()])
         try:
             fitter.fit_faces(data.chelsea())
             out["no_face_photo"] = "a face was found in a photo of a cat"

@@ -100,11 +100,14 @@ def _cmd_train(args):
     from .config import load_config
 
     config = load_config(args.config)
+    from training.box_correction import learn_box_corrections
     from training.train import load_training_set, train_fitter
 
     model, _ = _model(args, config, default=_dataset_model(args.data))
     samples, targets = load_training_set(args.data, args.targets)
     fitter, report = train_fitter(model, samples, targets, config.cascade)
+    # For photos: how each face detector's box relates to the landmark detector's.
+    fitter.meta["box_corrections"] = learn_box_corrections(samples, seed=config.cascade.seed)
     fitter.save(args.out)
     print(json.dumps({"out": args.out, "cascade_stages": len(fitter.cascade.stages),
                       "cascade_stage_errors": report["cascade_stage_errors"],
@@ -118,8 +121,6 @@ EXIT_FAILED, EXIT_NO_FACE = 1, 3
 
 
 def _cmd_fit(args):
-    import numpy as np
-
     from .face_detector import make_face_detector
     from .fitter import Fitter, NoFaceError
     from .image_io import read_image
@@ -183,8 +184,7 @@ def _cmd_fit(args):
                     info.update(box=list(face.box), score=face.score,
                                 face_detector=getattr(fitter.face_detector, "name", "?"))
                 result.save(name, image, info=info)
-                detected = result.initial_landmarks
-                write_pts(name.with_name(name.name + "_detected.pts"), detected[np.isfinite(detected).all(axis=1)])
+                write_pts(name.with_name(name.name + "_detected.pts"), result.initial_landmarks, allow_nan=True)
                 yaw, pitch, roll = result.yaw_pitch_roll
                 which = "" if len(faces) == 1 else f" face {k} (score {face.score:.2f})"
                 print(f"{path}{which}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")

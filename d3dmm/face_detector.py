@@ -110,6 +110,16 @@ class DlibFaceDetector:
         return sorted(faces, key=lambda f: -f.score)
 
 
+def corrected_box(box, correction):
+    """A detector's box moved and scaled by a learned correction (``training.box_correction``):
+    the centre shifted by ``shift`` times the box size, the size scaled by ``scale``."""
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    (dx, dy), (sx, sy) = correction["shift"], correction["scale"]
+    cx, cy = (x0 + x1) / 2 + dx * w, (y0 + y1) / 2 + dy * h
+    return (cx - sx * w / 2, cy - sy * h / 2, cx + sx * w / 2, cy + sy * h / 2)
+
+
 def dlib_pixels(image):
     """The image as dlib takes it: uint8 grey or RGB, contiguous (dlib turns RGB grey its own way,
     which its detector and shape predictor were trained with)."""

@@ -17,7 +17,7 @@ import numpy as np
 from .canonical import check_image
 from .cascade import Cascade
 from .detector import LandmarkDetector
-from .face_detector import default_face_detector
+from .face_detector import corrected_box, default_face_detector
 from .features import features_from_params
 from .fileio import NpzReader, save_npz
 from .landmarks import N_LANDMARKS
@@ -127,9 +127,15 @@ class Fitter:
         faces = self.face_detector.detect(image)
         if not faces:
             raise NoFaceError(f"no face found (face detector {getattr(self.face_detector, 'name', '?')})")
+        # The fitter's own landmark detector learned tight landmark boxes: a face detector's
+        # box is corrected as learned on renders (a landmarker of its own takes it as it is).
+        correction = None
+        if self.landmarker is self.detector:
+            correction = self.meta.get("box_corrections", {}).get(getattr(self.face_detector, "name", None))
         out = []
         for face in faces[:max_faces]:
-            landmarks = self.landmarker.detect(image, face.box)
+            box = face.box if correction is None else corrected_box(face.box, correction)
+            landmarks = self.landmarker.detect(image, box)
             out.append((face, self._run(image, np.zeros(self.cascade.n_shape), self.initial_pose(landmarks), landmarks)))
         return out
 

@@ -7,8 +7,14 @@ import numpy as np
 from .fileio import write_text
 
 
-def read_pts(path):
+def read_pts(path, allow_nan=False):
     """Read a ``.pts`` file.
+
+    Parameters
+    ----------
+    allow_nan : bool
+        Accept ``nan nan`` point lines (d3dmm writes them for landmarks a model does not
+        define, so a 68-point file keeps its indices).
 
     Returns
     -------
@@ -42,20 +48,23 @@ def read_pts(path):
         raise ValueError(f"{path}: a point line is not two numbers ({exc})") from None
     if pts.shape != (n, 2):
         raise ValueError(f"{path}: each point line must hold two numbers")
-    if not np.all(np.isfinite(pts)):
+    bad = ~np.isfinite(pts)
+    if np.isinf(pts).any() or (bad.any() and not allow_nan) or (bad.any(axis=1) != bad.all(axis=1)).any():
         raise ValueError(f"{path}: non-finite point coordinates")
     return pts - 1.0
 
 
-def write_pts(path, points):
+def write_pts(path, points, allow_nan=False):
     """Write ``points`` (n, 2) (0-based pixels) as a ``.pts`` file, atomically.
 
-    A NaN point (undefined landmark) has no ``.pts`` encoding and is refused.
+    A NaN point (undefined landmark) has no standard ``.pts`` encoding: it is refused,
+    or with ``allow_nan`` written as ``nan nan`` (read back by ``read_pts(allow_nan=True)``).
     """
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 2:
         raise ValueError(f"points: expected shape (n, 2), got {points.shape}")
-    if not np.all(np.isfinite(points)):
+    nan = np.isnan(points)
+    if np.isinf(points).any() or (nan.any() and not allow_nan) or (nan.any(axis=1) != nan.all(axis=1)).any():
         raise ValueError("points: NaN or infinite values cannot be written to .pts; drop undefined landmarks first")
     # repr round-trips exactly; float32 coordinates stay exact through the 1-based shift.
     body = "\n".join(f"{x + 1!r} {y + 1!r}" for x, y in points.tolist())

@@ -168,7 +168,8 @@ class FitResult:
         ``STEM.json`` (pose, yaw/pitch/roll, alpha, landmarks, history: what :meth:`load`
         reads), ``STEM.ply`` (mesh, image pixels), ``STEM.npy`` (depth, mm, float32) and
         ``STEM_depth.png`` (16-bit, with the ``STEM_depth.json`` that turns it into mm),
-        ``STEM.pts`` (the landmarks the model defines) and ``STEM_overlay.png``; the depth
+        ``STEM.pts`` (the 68 reprojected landmarks, ``nan nan`` where the model defines
+        none) and ``STEM_overlay.png``; the depth
         maps and the overlay only when the image is given.
 
         Parameters
@@ -209,7 +210,7 @@ class FitResult:
             with atomic_path(named("_overlay.png")) as tmp:
                 cv2.imwrite(str(tmp), cv2.cvtColor(self.overlay(image), cv2.COLOR_RGB2BGR))
         lm = self.landmarks
-        write_pts(named(".pts"), lm[np.isfinite(lm).all(axis=1)])
+        write_pts(named(".pts"), lm, allow_nan=True)  # 68 points: NaN where the model defines none
         yaw, pitch, roll = self.yaw_pitch_roll
         record = dict(info or {})
         record.update({

@@ -325,3 +325,44 @@ def test_dlib_detector_and_landmarker_on_a_photo():
     eyes = points[36:48].mean(axis=0)
     assert x0 < eyes[0] < x1 and y0 < eyes[1] < (y0 + y1) / 2 + 10
     assert DlibFaceDetector().detect(data.chelsea()) == []  # a cat
+
+
+def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch):
+    import d3dmm.face_detector as fd
+    import training.box_correction as bc
+    from d3dmm.face_detector import Face, corrected_box
+    from training.train import TrainingImage
+
+    class HighBoxes:
+        """A face detector whose box is 1.25 times the landmark box, its centre 20% higher."""
+
+        name = "high"
+
+        def __init__(self):
+            self.truth = {}
+
+        def detect(self, image):
+            x0, y0, x1, y1 = self.truth[id(image)]
+            w, h = x1 - x0, y1 - y0
+            cx, cy = (x0 + x1) / 2, (y0 + y1) / 2 - 0.2 * 1.25 * h
+            return [Face((cx - 0.625 * w, cy - 0.625 * h, cx + 0.625 * w, cy + 0.625 * h), 1.0)]
+
+    detector = HighBoxes()
+    monkeypatch.setattr(fd, "FACE_DETECTORS", {"high": lambda: detector})
+    monkeypatch.setattr(bc, "FACE_DETECTORS", fd.FACE_DETECTORS)
+    fitter, _, test = trained
+    samples = [TrainingImage(s.image, s.landmarks, s.identity)
+               for s in (load_sample(p) for p in sorted((test / "samples").glob("*.npz")))]
+    for s in samples:
+        detector.truth[id(s.image)] = landmark_box(s.landmarks)
+    learned = bc.learn_box_corrections(samples)["high"]
+    assert learned["matched"] == len(samples)
+    np.testing.assert_allclose(learned["shift"], [0.0, 0.2], atol=1e-9)
+    np.testing.assert_allclose(learned["scale"], [0.8, 0.8], atol=1e-9)
+    s = samples[0]
+    np.testing.assert_allclose(corrected_box(detector.detect(s.image)[0].box, learned), landmark_box(s.landmarks),
+                               atol=1e-6)
+    # The fitter applies it for its own landmark detector.
+    own = Fitter(fitter.model, fitter.detector, fitter.cascade, {"box_corrections": {"high": learned}},
+                 face_detector=detector)
+    np.testing.assert_allclose(own.fit_faces(s.image)[0][1].alpha, own.fit(s.image, box=landmark_box(s.landmarks)).alpha)

@@ -386,3 +386,19 @@ def test_mesh_export_keeps_vertex_order(tmp_path, small_model, suffix):
     np.testing.assert_array_equal(mesh.faces, small_model.triangles)
     with pytest.raises(ValueError, match="unknown mesh type 'xyz'"):
         export_mesh(tmp_path / "face.xyz", small_model.mean, small_model.triangles)
+
+
+def test_pts_with_undefined_landmarks_keeps_the_indices(tmp_path):
+    pts = np.random.default_rng(4).uniform(0, 640, (68, 2))
+    pts[:17] = np.nan
+    with pytest.raises(ValueError, match="cannot be written to .pts"):
+        write_pts(tmp_path / "a.pts", pts)
+    write_pts(tmp_path / "a.pts", pts, allow_nan=True)
+    with pytest.raises(ValueError, match="non-finite point coordinates"):
+        read_pts(tmp_path / "a.pts")
+    back = read_pts(tmp_path / "a.pts", allow_nan=True)
+    np.testing.assert_allclose(back, pts, equal_nan=True)
+    half = pts.copy()
+    half[20, 0] = np.nan  # one coordinate only: not an undefined landmark
+    with pytest.raises(ValueError, match="cannot be written"):
+        write_pts(tmp_path / "b.pts", half, allow_nan=True)

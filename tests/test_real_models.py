@@ -59,8 +59,8 @@ def test_whole_pipeline_on_a_50_landmark_model_without_albedo(real_model_path, t
                  "--out", str(fitter)]) == 0
     samples = sorted((cv / "data" / "samples").glob("*.npz"))[:2]
     assert main(["fit", *map(str, samples), "--fitter", str(fitter), "--out", str(tmp_path / "fits")]) == 0
-    pts = read_pts(tmp_path / "fits" / "000000.pts")
-    assert pts.shape == (50, 2) and np.isfinite(pts).all()
+    pts = read_pts(tmp_path / "fits" / "000000.pts", allow_nan=True)
+    assert pts.shape == (68, 2) and np.isnan(pts[UNDEFINED]).all() and np.isfinite(np.delete(pts, UNDEFINED, 0)).all()
     fit = json.loads((tmp_path / "fits" / "000000.json").read_text())
     assert len(fit["alpha_mm"]) == load_model(real_model_path).n_components
     assert main(["evaluate", "--config", str(config), "--fitter", str(fitter), "--data", str(cv / "data"),

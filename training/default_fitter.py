@@ -23,12 +23,14 @@ from d3dmm.fitter import FITTER_FORMAT_VERSION, Fitter
 IDENTITIES = 150
 SAMPLES_PER_IDENTITY = 2
 SEED = 0
+# Bumped when what goes into the default fitter changes (3: the face detectors' box corrections).
+RECIPE = 3
 
 
 def default_fitter_path():
     """Where the default fitter is cached."""
     desc = json.dumps([FITTER_FORMAT_VERSION, builtin_key(), IDENTITIES, SAMPLES_PER_IDENTITY, SEED,
-                       asdict(CascadeConfig())], sort_keys=True)
+                       asdict(CascadeConfig()), RECIPE], sort_keys=True)
     return cache_dir() / "fitters" / f"default-{hashlib.sha1(desc.encode()).hexdigest()[:12]}.npz"
 
 
@@ -40,6 +42,7 @@ def default_fitter(progress=True):
             return Fitter.load(path)
         except ValueError:
             pass  # a corrupt cache entry is rebuilt
+    from .box_correction import learn_box_corrections
     from .synth import synthesize
     from .train import load_training_set, train_fitter
 
@@ -52,6 +55,7 @@ def default_fitter(progress=True):
         synthesize(config, tmp, n_jobs=2, model=model, progress=progress)
         samples, targets = load_training_set(tmp, progress=progress)
         fitter, _ = train_fitter(model, samples, targets, CascadeConfig(), progress=progress)
+        fitter.meta["box_corrections"] = learn_box_corrections(samples)
     fitter.meta["default_fitter"] = {"identities": IDENTITIES, "samples_per_identity": SAMPLES_PER_IDENTITY,
                                      "seed": SEED, "targets": "synthetic ground truth"}
     fitter.save(path)
