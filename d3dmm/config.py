@@ -142,6 +142,7 @@ class CascadeConfig:
     features: str = "hog"  # a kind of d3dmm.features.FEATURES: "hog", or "patches" (raw intensity cells)
     updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
     per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
+    photometric: bool = False  # disturb the cascade's training images as photos differ from renders
     detector_stages: int = 4
     detector_perturbations: int = 4
     seed: int = 0

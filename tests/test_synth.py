@@ -111,3 +111,15 @@ def test_other_model_with_fewer_landmarks(small_model, tmp_path):
     s = load_sample(tmp_path / "user" / "samples" / "000000.npz")
     assert np.isnan(s.landmarks[:17]).all() and np.isfinite(s.landmarks[17:]).all()
     assert 0.3 <= m["model_floor_rms_mm"] <= 1.5
+
+
+def test_photometric_augmentation_is_seeded_and_stays_an_image():
+    from training.photometric import augment
+
+    gray = np.tile(np.linspace(0, 1, 128, dtype=np.float32), (128, 1))
+    a = augment(gray, np.random.default_rng([0, 5]))
+    b = augment(gray, np.random.default_rng([0, 5]))
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == gray.shape and a.dtype == np.float32 and 0 <= a.min() and a.max() <= 1
+    assert np.abs(a - gray).mean() > 0.01
+    assert not np.array_equal(a, augment(gray, np.random.default_rng([0, 6])))

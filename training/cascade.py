@@ -12,6 +12,7 @@ from d3dmm.cascade import Cascade, to_canonical_pose
 from d3dmm.features import make_features
 from d3dmm.regressor import LinearRegressor
 
+from .photometric import augment
 from .regressors import make_learner
 from .ridge import group_split
 
@@ -51,13 +52,16 @@ class CascadeTrainer:
         error it lowers by at least ``min_improvement``; the cascade stops when it lowers
         none. Else one lambda per stage, and the cascade stops when the mean held-out
         error falls by less.
+    photometric : bool
+        Disturb each sample's canonical image as photographs differ from renders
+        (:func:`training.photometric.augment`, seeded per sample).
     n_jobs : int or None
         Threads that bin the training images' gradients (None: one per CPU the process may run on).
     """
 
     def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
                  held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4,
-                 features="hog", updater="ridge", per_parameter=True, n_jobs=None, progress=False):
+                 features="hog", updater="ridge", per_parameter=True, photometric=False, n_jobs=None, progress=False):
         self.n_stages = n_stages
         self.n_shape = n_shape
         self.lambdas = lambdas
@@ -71,6 +75,7 @@ class CascadeTrainer:
         self.features = features
         self.updater = updater
         self.per_parameter = per_parameter
+        self.photometric = photometric
         self.n_jobs = n_jobs
         self.progress = progress
 
@@ -108,9 +113,14 @@ class CascadeTrainer:
         # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
         frames = [cascade.frame(p0) for _, p0 in starts]
         # Threads: OpenCV and numpy release the GIL for most of this.
+        def source(i):
+            canonical = frames[i].warp(grays[i])
+            if self.photometric:
+                canonical = augment(canonical, np.random.default_rng([self.seed, i]))
+            return cascade.feature_image(canonical, compact=True)
+
         with ThreadPoolExecutor(self.n_jobs or len(os.sched_getaffinity(0))) as pool:
-            sources = list(pool.map(lambda i: cascade.feature_image(frames[i].warp(grays[i]), compact=True),
-                                    range(len(grays))))
+            sources = list(pool.map(source, range(len(grays))))
         lms, current, goal = [], [], []
         for frame, (a0, p0), (a1, p1), lm in zip(frames, starts, targets, initial_landmarks):
             lms.append(frame.to_canonical(np.asarray(lm)[cascade.landmarks]))

@@ -133,7 +133,7 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
     k = min(c.shape_components, model.n_components)
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
                              features=c.features, updater=c.updater, per_parameter=c.per_parameter,
-                             progress=progress)
+                             photometric=c.photometric, progress=progress)
     trainer.fit(
         model,
         [samples[i].image for i, _, _ in starts],
