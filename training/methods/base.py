@@ -116,6 +116,36 @@ class FittingMethod:
         return FitResult(alpha, pose, self.model, start.landmarks, method=self.name)
 
 
+class RegularisedMethod(FittingMethod):
+    """A method with one regularisation weight, chosen on the training folds.
+
+    ``fit`` takes the value of ``[evaluation] <grid>`` whose fits of the training set's
+    selection samples have the lowest mean face RMSE (``lambda_``, every value's score in
+    ``lambda_scores_``); without a training set, ``from_fitter`` takes the fitter file's
+    ``<name>_lambda`` or the middle of the grid. A subclass sets ``grid`` and implements
+    ``fit_with(landmarks, image_shape, value) -> (alpha, pose)``.
+    """
+
+    grid = ""  # the [evaluation] key of the values tried
+
+    def fit_with(self, landmarks, image_shape, value):
+        raise NotImplementedError(f"method {self.name!r}: fit_with is not implemented")
+
+    def fit(self, samples):
+        self.lambda_, self.lambda_scores_ = choose_by_face_rmse(getattr(self.config.evaluation, self.grid),
+                                                                self.fit_with, samples.selection, self.model)
+        return self
+
+    def from_fitter(self, fitter):
+        grid = getattr(self.config.evaluation, self.grid)
+        self.lambda_ = float(fitter.meta.get(f"{self.name}_lambda", grid[len(grid) // 2]))
+        self.lambda_scores_ = None
+        return self
+
+    def fit_image(self, image, start):
+        return self.result(*self.fit_with(start.landmarks, image.shape[:2], self.lambda_), start)
+
+
 def posed(model, sample, alpha, pose):
     """A fit's vertices ``(n, 3)`` in the sample's camera frame, mm."""
     return pose.to_camera(model.instance(alpha), sample.pixels_per_mm)
