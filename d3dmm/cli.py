@@ -123,10 +123,25 @@ EXIT_FAILED, EXIT_NO_FACE = 1, 3
 def _cmd_fit(args):
     from .face_detector import make_face_detector
     from .fitter import Fitter, NoFaceError
-    from .image_io import read_image
+    from .image_io import check_image_file, read_image
     from .landmarker import make_landmarker
     from .pts import write_pts
 
+    for key in ("face", "max_faces"):
+        if getattr(args, key) is not None and getattr(args, key) < (1 if key == "max_faces" else 0):
+            raise ValueError(f"--{key.replace('_', '-')}: expected a count of at least {1 if key == 'max_faces' else 0}")
+    # Every photo's header first: a bad or huge file is reported before a fitter is loaded or built.
+    failed, images = 0, []
+    for path in args.images:
+        try:
+            if not str(path).endswith(".npz"):
+                check_image_file(path, args.max_pixels)
+            images.append(path)
+        except ValueError as exc:
+            failed += 1
+            print(f"{path}: error: {exc}", file=sys.stderr)
+    if not images:
+        return EXIT_FAILED
     if args.fitter:
         fitter = Fitter.load(args.fitter)
     else:
@@ -138,13 +153,10 @@ def _cmd_fit(args):
     box = None
     if args.box:
         box = tuple(float(v) for v in args.box.split(","))
-    for key in ("face", "max_faces"):
-        if getattr(args, key) is not None and getattr(args, key) < (1 if key == "max_faces" else 0):
-            raise ValueError(f"--{key.replace('_', '-')}: expected a count of at least {1 if key == 'max_faces' else 0}")
     out = Path(args.out)
-    failed = no_face = 0
+    no_face = 0
     photo_landmarker = None
-    for path in args.images:
+    for path in images:
         stem = out / Path(path).stem
         try:
             image_box = box

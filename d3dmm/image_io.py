@@ -18,6 +18,37 @@ import numpy as np
 MAX_PIXELS = 100_000_000
 
 
+def check_image_file(path, max_pixels=MAX_PIXELS):
+    """Check an image file from its header only (no pixel decoded): readable, at most ``max_pixels``.
+
+    Returns
+    -------
+    (width, height) : int
+
+    Raises
+    ------
+    ValueError
+        Naming the file (see :func:`read_image`).
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    previous = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except FileNotFoundError:
+        raise ValueError(f"{path}: not a readable image (no such file)") from None
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable image ({exc})") from None
+    finally:
+        Image.MAX_IMAGE_PIXELS = previous
+    if w * h > max_pixels:
+        raise ValueError(f"{path}: {w}x{h} px exceeds the limit of {max_pixels} pixels (raise it with --max-pixels)")
+    return w, h
+
+
 def read_image(path, max_pixels=MAX_PIXELS):
     """Read an image file for fitting.
 
@@ -39,21 +70,16 @@ def read_image(path, max_pixels=MAX_PIXELS):
     from PIL import Image, ImageOps, UnidentifiedImageError
 
     path = Path(path)
+    check_image_file(path, max_pixels)
     previous = Image.MAX_IMAGE_PIXELS
-    Image.MAX_IMAGE_PIXELS = None  # our own limit, checked below from the header
+    Image.MAX_IMAGE_PIXELS = None  # our own limit, checked from the header above
     try:
         with Image.open(path) as im:
-            w, h = im.size
-            if w * h > max_pixels:
-                raise ValueError(f"{path}: {w}x{h} px exceeds the limit of {max_pixels} pixels "
-                                 "(raise it with --max-pixels)")
             im.load()
             im = ImageOps.exif_transpose(im)
             array = _to_uint8(im)
     except (UnidentifiedImageError, Image.DecompressionBombError) as exc:
         raise ValueError(f"{path}: not a readable image ({exc})") from None
-    except FileNotFoundError:
-        raise ValueError(f"{path}: not a readable image (no such file)") from None
     except OSError as exc:  # truncated or corrupt data, unreadable file
         raise ValueError(f"{path}: not a readable image ({exc})") from None
     finally:

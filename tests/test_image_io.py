@@ -70,3 +70,17 @@ def test_bad_files_are_clear_errors(tmp_path):
         read_image(tmp_path / "notes.jpg")
     with pytest.raises(ValueError, match=r"gone.png: not a readable image \(no such file\)"):
         read_image(tmp_path / "gone.png")
+
+
+def test_fit_checks_photo_headers_before_loading_a_fitter(tmp_path, capsys):
+    from d3dmm.cli import main
+
+    _png_declaring(tmp_path / "huge.png", 20000, 20000)
+    (tmp_path / "notes.jpg").write_text("not a picture")
+    code = main(["fit", str(tmp_path / "huge.png"), str(tmp_path / "notes.jpg"), "--fitter",
+                 str(tmp_path / "no_such_fitter.npz"), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "huge.png: error: " in err and "exceeds the limit of 100000000 pixels" in err
+    assert "notes.jpg: error: " in err and "not a readable image" in err
+    assert "no_such_fitter" not in err  # no fitter was loaded for files that cannot be fitted
