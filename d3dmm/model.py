@@ -188,7 +188,7 @@ class MorphableModel:
         """
         out = np.full((N_LANDMARKS, 3), np.nan)
         sub = self.landmark_submodel()
-        out[sub.indices] = sub.shape(alpha)
+        out[sub.indices] = sub.shape(None if alpha is None else self._coefficients(alpha))
         return out
 
     def landmark_submodel(self, indices=None, n_components=None):
