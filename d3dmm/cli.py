@@ -14,6 +14,17 @@ from pathlib import Path
 from ._version import __version__
 
 
+def _positive_int(text):
+    """An argparse type: an integer of at least 1 (argparse names the option in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
+    return value
+
+
 def _add_config(p):
     p.add_argument("--config", metavar="FILE", help="TOML config (every key has a default)")
 
@@ -116,8 +127,9 @@ def _cmd_train(args):
     return 0
 
 
-# Exit codes of d3dmm fit: 1 a file failed, 3 no face was found in some image (and nothing else failed).
-EXIT_FAILED, EXIT_NO_FACE = 1, 3
+# Exit codes: 1 some item of a batch failed (the others are done), 2 bad input or a file that
+# cannot be read or written (nothing done), 3 no face found in some image (d3dmm fit), 130 interrupted.
+EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NO_FACE, EXIT_INTERRUPTED = 1, 2, 3, 130
 
 
 def _cmd_fit(args):
@@ -130,6 +142,14 @@ def _cmd_fit(args):
     for key in ("face", "max_faces"):
         if getattr(args, key) is not None and getattr(args, key) < (1 if key == "max_faces" else 0):
             raise ValueError(f"--{key.replace('_', '-')}: expected a count of at least {1 if key == 'max_faces' else 0}")
+    box = None
+    if args.box:
+        try:
+            box = tuple(float(v) for v in args.box.split(","))
+        except ValueError:
+            box = ()
+        if len(box) != 4:
+            raise ValueError(f"--box: expected 4 comma-separated numbers X0,Y0,X1,Y1, got {args.box!r}")
     # Every photo's header first: a bad or huge file is reported before a fitter is loaded or built.
     failed, images = 0, []
     for path in args.images:
@@ -150,9 +170,6 @@ def _cmd_fit(args):
         fitter = default_fitter()
     if args.face_detector:
         fitter.face_detector = make_face_detector(args.face_detector)
-    box = None
-    if args.box:
-        box = tuple(float(v) for v in args.box.split(","))
     out = Path(args.out)
     no_face = 0
     photo_landmarker = None
@@ -252,6 +269,7 @@ def _cmd_evaluate(args):
 def build_parser():
     parser = argparse.ArgumentParser(prog="d3dmm", description="Discriminative 3D Morphable Model fitting.")
     parser.add_argument("--version", action="version", version=f"d3dmm {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("synth", help="write a synthetic depth/image data set",
@@ -263,7 +281,7 @@ def build_parser():
     p.add_argument("--samples-per-identity", type=int, dest="samples_per_identity", help="samples per identity")
     p.add_argument("--seed", type=int, help="data set seed")
     p.add_argument("--previews", action="store_true", help="also write preview PNGs")
-    p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, metavar="N", help="worker processes (default 1)")
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("register", help="register the model onto every scan of a data set (regression targets)",
@@ -272,7 +290,7 @@ def build_parser():
     p.add_argument("--data", required=True, metavar="DIR", help="data set directory (manifest.json, samples/)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
     _add_model(p, "the data set's own model.npz")
-    p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, metavar="N", help="worker processes (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
     p.set_defaults(func=_cmd_register)
 
@@ -348,9 +366,16 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as exc:
-        print(f"d3dmm {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as exc:
+        if args.debug:
+            raise
+        # A file-system error names its file: "OUT: Is a directory", say, not a traceback.
+        message = exc if isinstance(exc, ValueError) else f"{exc.filename or ''}: {exc.strerror or exc}"
+        print(f"d3dmm {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"d3dmm {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ names the file, the section and the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -215,6 +216,8 @@ def _coerce(where, key, value, expected, items=None):
             return value
     elif expected is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ValueError(f"{where} {key}: expected a finite number, got {value!r}")
             return float(value)
     elif expected is str:
         if isinstance(value, str):
@@ -225,6 +228,8 @@ def _coerce(where, key, value, expected, items=None):
                 return list(value)
             raise ValueError(f"{where} {key}: expected a list of strings, got {value!r}")
         if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            if not all(math.isfinite(v) for v in value):
+                raise ValueError(f"{where} {key}: expected finite numbers, got {value!r}")
             return [float(v) for v in value]
         raise ValueError(f"{where} {key}: expected a list of numbers, got {value!r}")
     raise ValueError(f"{where} {key}: expected {expected.__name__}, got {type(value).__name__} {value!r}")

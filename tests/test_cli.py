@@ -98,3 +98,36 @@ def test_train_and_fit_commands(tmp_path, capsys):
     assert read_pts(out / "face.pts").shape == (68, 2)
     assert main(["fit", str(tmp_path / "missing.png"), "--fitter", str(tmp_path / "f.npz"), "--out", str(out)]) == 1
     assert "not a readable image" in capsys.readouterr().err
+
+
+def test_bad_options_and_files_are_one_line_errors(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("[data]\nyaw_deg = nan\n")
+    assert main(["synth", "--config", str(config), "--out", str(tmp_path / "ds")]) == 2
+    assert "[data] yaw_deg: expected a finite number, got nan" in capsys.readouterr().err
+    config.write_text("[cascade]\nlambdas = [nan, 1]\n")
+    assert main(["synth", "--config", str(config), "--out", str(tmp_path / "ds")]) == 2
+    assert "[cascade] lambdas: expected finite numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        main(["synth", "--out", str(tmp_path / "ds"), "-j", "0"])
+    assert info.value.code == 2 and "argument -j/--jobs: expected at least 1, got 0" in capsys.readouterr().err
+    assert main(["fit", str(tmp_path / "x.png"), "--box", "a,b,c,d", "--out", str(tmp_path / "o")]) == 2
+    assert "--box: expected 4 comma-separated numbers X0,Y0,X1,Y1, got 'a,b,c,d'" in capsys.readouterr().err
+    # A file where the output directory should be: one line naming it, no traceback.
+    (tmp_path / "taken").write_text("")
+    assert main(["model", "--out", str(tmp_path / "taken" / "m.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("d3dmm model: error: ") and "taken" in err and "Traceback" not in err
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    import os
+
+    from d3dmm.fileio import write_json
+
+    old = os.umask(0o027)
+    try:
+        write_json(tmp_path / "a.json", {"x": 1})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
