@@ -105,7 +105,7 @@ def main():
     from threadpoolctl import threadpool_limits
 
     from d3dmm.builtin import cache_dir
-    from d3dmm.image_io import read_image as _read_image
+    from d3dmm.image_io import read_image
     from d3dmm.fitter import NoFaceError
     from d3dmm.landmarker import default_landmarker
     from training.default_fitter import default_fitter
@@ -133,7 +133,7 @@ def main():
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     with threadpool_limits(limits=1):
         for name, file in PHOTOS.items():
-            image = _read_image(folder / file)
+            image = read_image(folder / file)
             truth = annotation(folder, name)
             fitter.fit_faces(image)  # warm caches once
             t0 = time.perf_counter()
@@ -154,14 +154,14 @@ def main():
             out["images"][name] = record
         from skimage import data
 
-        photos = {name: _read_image(folder / file) for name, file in PHOTOS.items()}
+        photos = {name: read_image(folder / file) for name, file in PHOTOS.items()}
         out["face_detectors"] = compare_detectors(folder, photos, [data.chelsea(), data.coffee(), data.rocket()])
         try:
             fitter.fit_faces(data.chelsea())
             out["no_face_photo"] = "a face was found in a photo of a cat"
         except NoFaceError:
             out["no_face_photo"] = "no face found"
-        big = cv2.resize(_read_image(folder / "breakingbad.jpg"), (1920, 1080))
+        big = cv2.resize(read_image(folder / "breakingbad.jpg"), (1920, 1080))
         t0 = time.perf_counter()
         faces = fitter.fit_faces(big)
         out["ms_per_face_1080p"] = round(1000 * (time.perf_counter() - t0) / len(faces), 2)

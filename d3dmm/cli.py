@@ -14,15 +14,19 @@ from pathlib import Path
 from ._version import __version__
 
 
-def _positive_int(text):
-    """An argparse type: an integer of at least 1 (argparse names the option in its error)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
-    return value
+def _int_at_least(minimum):
+    """An argparse type: an integer of at least ``minimum`` (argparse names the option in its error)."""
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected at least {minimum}, got {value}")
+        return value
+
+    return parse
 
 
 def _add_config(p):
@@ -139,9 +143,6 @@ def _cmd_fit(args):
     from .landmarker import make_landmarker
     from .pts import write_pts
 
-    for key in ("face", "max_faces"):
-        if getattr(args, key) is not None and getattr(args, key) < (1 if key == "max_faces" else 0):
-            raise ValueError(f"--{key.replace('_', '-')}: expected a count of at least {1 if key == 'max_faces' else 0}")
     box = None
     if args.box:
         try:
@@ -172,22 +173,29 @@ def _cmd_fit(args):
         fitter.face_detector = make_face_detector(args.face_detector)
     out = Path(args.out)
     no_face = 0
-    photo_landmarker = None
+    # A sample file's box is the landmark box the fitter's own detector learned; a photo's
+    # landmarker is the best installed. Each is made once (dlib's loads a 100 MB model).
+    landmarkers = {}
+
+    def landmarker(kind, name):
+        if kind not in landmarkers:
+            landmarkers[kind] = make_landmarker(name, fitter.detector)
+        return landmarkers[kind]
+
     for path in images:
         stem = out / Path(path).stem
         try:
             image_box = box
             truth = ""
             if str(path).endswith(".npz"):
-                # A sample file: its image, and a face box from its landmarks (the box
-                # convention of the fitter's own landmark detector, its default here).
+                # A sample file: its image, and a face box from its landmarks.
                 from .canonical import landmark_box
                 from .sample import load_sample
 
                 sample = load_sample(path)
                 image = sample.image
                 image_box = box or landmark_box(sample.landmarks)
-                fitter.landmarker = make_landmarker(args.landmarker or "ours", fitter.detector)
+                fitter.landmarker = landmarker("sample", args.landmarker or "ours")
                 if sample.pose is not None:
                     from .pose import WeakPerspectivePose
 
@@ -195,9 +203,7 @@ def _cmd_fit(args):
                     truth = f" (true {t_yaw:.1f} {t_pitch:.1f} {t_roll:.1f})"
             else:
                 image = read_image(path, args.max_pixels)
-                if photo_landmarker is None:
-                    photo_landmarker = make_landmarker(args.landmarker, fitter.detector)
-                fitter.landmarker = photo_landmarker
+                fitter.landmarker = landmarker("photo", args.landmarker)
             if image_box is not None:
                 faces = [(None, fitter.fit(image, box=image_box))]
             else:
@@ -281,7 +287,7 @@ def build_parser():
     p.add_argument("--samples-per-identity", type=int, dest="samples_per_identity", help="samples per identity")
     p.add_argument("--seed", type=int, help="data set seed")
     p.add_argument("--previews", action="store_true", help="also write preview PNGs")
-    p.add_argument("-j", "--jobs", type=_positive_int, default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("register", help="register the model onto every scan of a data set (regression targets)",
@@ -290,7 +296,7 @@ def build_parser():
     p.add_argument("--data", required=True, metavar="DIR", help="data set directory (manifest.json, samples/)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
     _add_model(p, "the data set's own model.npz")
-    p.add_argument("-j", "--jobs", type=_positive_int, default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
     p.set_defaults(func=_cmd_register)
 
@@ -313,8 +319,9 @@ def build_parser():
                    help="a fitter from d3dmm train (default: the built-in model's, built on first use in about a "
                         "minute and cached)")
     p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: every face the face detector finds)")
-    p.add_argument("--face", type=int, metavar="N", help="fit only the N-th face found (0: the best-scoring)")
-    p.add_argument("--max-faces", type=int, dest="max_faces", metavar="K", help="fit at most K faces, best first")
+    p.add_argument("--face", type=_int_at_least(0), metavar="N", help="fit only the N-th face found (0: the best-scoring)")
+    p.add_argument("--max-faces", type=_int_at_least(1), dest="max_faces", metavar="K",
+                   help="fit at most K faces, best first")
     p.add_argument("--face-detector", dest="face_detector", choices=("dlib", "haar"),
                    help="default dlib's HOG detector when installed (the photos extra), else OpenCV's Haar cascade")
     p.add_argument("--landmarker", choices=("dlib", "ours"),

@@ -50,6 +50,7 @@ class FitResult:
     method: str = ""
 
     def __post_init__(self):
+        self._renderings = {}
         alpha = np.zeros(self.model.n_components)
         given = np.asarray(self.alpha, dtype=float).reshape(-1)
         if given.size > alpha.size:
@@ -100,13 +101,21 @@ class FitResult:
             return [(self.alpha, self.pose)]
         return [(a, WeakPerspectivePose.from_vector(p)) for a, p in zip(self.history_alpha, self.history_pose)]
 
-    def depth_image(self, shape):
-        """The fitted surface's depth, ``(H, W)`` float in mm (z of the model frame), NaN off the face."""
+    def rendering(self, shape):
+        """The fitted mesh rendered, shaded, into an image of ``shape`` (H, W): a
+        :class:`d3dmm.render.Rendering`, made once per size (the depth map and the overlay share it)."""
         from .render import MeshRenderer
 
-        scale = self.pose.scale
-        camera = np.column_stack([self.vertices[:, :2] / scale, self.vertices[:, 2] / scale])
-        return MeshRenderer(camera, self.triangles).render(shape[0], shape[1], scale, shade=False).depth
+        key = tuple(int(v) for v in shape[:2])
+        if key not in self._renderings:
+            # The mesh in the photo's camera: x, y in mm at the pose's own px/mm, so pixels match.
+            scale = self.pose.scale
+            self._renderings[key] = MeshRenderer(self.vertices / scale, self.triangles).render(*key, scale)
+        return self._renderings[key]
+
+    def depth_image(self, shape):
+        """The fitted surface's depth, ``(H, W)`` float in mm (z of the model frame), NaN off the face."""
+        return self.rendering(shape).depth
 
     def mesh(self):
         """The fitted shape as a ``trimesh.Trimesh`` in image coordinates (pixels)."""
@@ -139,10 +148,7 @@ class FitResult:
             image = (np.clip(image, 0, 1) * 255).astype(np.uint8)
         out = np.ascontiguousarray(np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image[..., :3].copy())
         h, w = out.shape[:2]
-        scale = self.pose.scale
-        # The mesh in the photo's camera: x, y in mm at the pose's own px/mm, so pixels match.
-        camera = self.vertices / scale
-        shaded = MeshRenderer(camera, self.triangles).render(h, w, scale)
+        shaded = self.rendering((h, w))
         flat = out.reshape(-1, 3)
         mesh = 255.0 * np.asarray(shaded.hit_colour) * np.array([1.0, 0.85, 0.75])  # a warm grey, 3DDFA-like
         flat[shaded.pixels] = np.clip((1 - opacity) * flat[shaded.pixels] + opacity * mesh, 0, 255).astype(np.uint8)
@@ -155,7 +161,7 @@ class FitResult:
         shape = self.model.instance(self.alpha)
         ppm = 0.8 * h / max(np.ptp(shape[:, 1]), np.ptp(shape[:, 0]), 1e-6)
         centre = (shape.max(axis=0) + shape.min(axis=0)) / 2
-        front = (shape - centre) * [1.0, 1.0, 1.0] + [h / 2 / ppm, h / 2 / ppm, 1000.0]
+        front = shape - centre + [h / 2 / ppm, h / 2 / ppm, 1000.0]
         view = MeshRenderer(front, self.triangles).render(h, h, ppm)
         panel = np.full((h * h, 3), 255, np.uint8)
         panel[view.pixels] = (255 * np.asarray(view.hit_colour)).astype(np.uint8)

@@ -18,7 +18,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
-from d3dmm.dataset import guard_settings, read_manifest, target_path
+from d3dmm.dataset import Dataset, guard_settings, target_path
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
 from d3dmm.sample import load_sample
@@ -111,17 +111,17 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     from tqdm import tqdm
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
-    manifest = read_manifest(data_dir)
-    own_path = data_dir / manifest.get("model", {}).get("file", "model.npz")
-    # The workers read the model from a file: the data set's own when it is that model,
-    # else a copy beside the targets.
-    model_path = own_path
-    if model is None:
+    data = Dataset(data_dir)
+    own_path = data.model_path
+    given = model is not None
+    if not given:
         model_source = str(own_path)
         model = load_model(own_path)  # fail early, before any work, on an unreadable model
-    elif not (own_path.is_file() and model_fingerprint(load_model(own_path)) == model_fingerprint(model)):
-        model_path = out_dir / "model.npz"
     fingerprint = model_fingerprint(model)
+    # The workers read the model from a file: the data set's own when it is that model,
+    # else a copy beside the targets.
+    same = not given or (own_path.is_file() and model_fingerprint(load_model(own_path)) == fingerprint)
+    model_path = own_path if same else out_dir / "model.npz"
     config = config or RegistrationConfig()
     config_dict = asdict(config)
     guard_settings(out_dir / "settings.json", {"data": str(data_dir.resolve()), "model": fingerprint,
@@ -130,7 +130,7 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
                    compare=("data", "model", "registration"))
     if model_path != own_path and not model_path.is_file():
         save_model_npz(model, model_path)
-    samples = [data_dir / s["file"] for s in manifest["samples"]]
+    samples = data.sample_paths()
     todo = [s for s in samples if not target_path(out_dir, s).is_file()]
     start = time.perf_counter()
     records = []

@@ -302,9 +302,10 @@ def test_every_face_found_is_fitted_in_score_order(trained, tmp_path, capsys):
     assert (tmp_path / "out" / "000001.json").is_file() and not (tmp_path / "out" / "blank.json").exists()
     record = json.loads((tmp_path / "out" / "000001.json").read_text())
     assert record["landmarker"] == "ours" and read_pts(tmp_path / "out" / "000001_detected.pts").shape == (68, 2)
-    assert main(["fit", str(tmp_path / "render.png"), "--fitter", str(tmp_path / "f.npz"), "--face", "-1",
-                 "--out", str(tmp_path / "out")]) == 2
-    assert "--face: expected a count of at least 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        main(["fit", str(tmp_path / "render.png"), "--fitter", str(tmp_path / "f.npz"), "--face", "-1",
+              "--out", str(tmp_path / "out")])
+    assert info.value.code == 2 and "argument --face: expected at least 0, got -1" in capsys.readouterr().err
 
 
 def test_dlib_detector_and_landmarker_on_a_photo():

@@ -166,6 +166,7 @@ def test_fit_result_survives_save_load_and_pickle(small_model, tmp_path):
     np.testing.assert_allclose(back.initial_landmarks, lm, equal_nan=True)
     np.testing.assert_allclose(back.history_alpha, history_alpha)
     assert back.method == "test" and len(back.history) == 2
+    # In memory only, as joblib sends a result to a worker; no file is ever unpickled.
     again = pickle.loads(pickle.dumps(result))
     np.testing.assert_allclose(again.vertices, result.vertices)
     np.testing.assert_allclose(result.landmarks[small_model.defined_landmarks], lm[small_model.defined_landmarks],
