@@ -124,7 +124,7 @@ def main():
         eos = EosFitter(fitter.model, fitter.cascade.n_shape)
     except ImportError:
         pass
-    from training.baselines import landmark_linear_fit
+    from d3dmm.landmark_fit import landmark_linear_fit
     from d3dmm.result import FitResult
 
     out = {"face_detector": fitter.face_detector.name, "landmarker": fitter.landmarker.name, "images": {}}

@@ -119,7 +119,7 @@ def _cmd_train(args):
     from training.train import load_training_set, train_fitter
 
     model, _ = _model(args, config, default=_dataset_model(args.data))
-    samples, targets = load_training_set(args.data, args.targets)
+    samples, targets = load_training_set(args.data, args.targets, model=model)
     fitter, report = train_fitter(model, samples, targets, config.cascade)
     # For photos: how each face detector's box relates to the landmark detector's.
     fitter.meta["box_corrections"] = learn_box_corrections(samples, seed=config.cascade.seed)

@@ -134,6 +134,8 @@ class CascadeConfig:
 
     stages: int = 5  # at most; training stops when a stage helps held-out faces by less than min_improvement
     shape_components: int = 20  # shape coefficients regressed (standard deviations)
+    start: str = "landmark_fit"  # the cascade's start: the landmark fit's shape and pose, or "mean_shape"
+    start_sigma_mm: float = 2.0  # landmark noise on the face (mm) that weighs the start's shape prior
     augmentations: int = 5  # disturbed face boxes (initialisations) per training image
     box_scale: float = 0.1  # boxes are scaled by up to +- this
     box_shift: float = 0.1  # and shifted by up to +- this of their size
@@ -146,11 +148,20 @@ class CascadeConfig:
     photometric: bool = False  # disturb the cascade's training images as photos differ from renders
     detector_stages: int = 4
     detector_perturbations: int = 4
+    min_identities: int = 5  # training refuses fewer (the held-out identities choose lambda and the stop)
+    min_samples: int = 10
     seed: int = 0
 
     def validate(self, where):
-        for key in ("stages", "shape_components", "augmentations", "detector_stages", "detector_perturbations"):
+        for key in ("stages", "shape_components", "augmentations", "detector_stages", "detector_perturbations",
+                    "min_identities", "min_samples"):
             _positive(where, key, getattr(self, key))
+        from .landmark_fit import START_KINDS
+
+        if self.start not in START_KINDS:
+            raise ValueError(f"{where} start: expected one of {', '.join(START_KINDS)}, got {self.start!r}")
+        if not self.start_sigma_mm > 0:
+            raise ValueError(f"{where} start_sigma_mm: expected a value > 0, got {self.start_sigma_mm}")
         if not 0 < self.held_out_fraction < 1:
             raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
         if not self.lambdas or any(v <= 0 for v in self.lambdas):

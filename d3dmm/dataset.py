@@ -4,13 +4,20 @@ the settings guard every resumable output directory uses.
 A data set directory holds ``manifest.json`` (its ``samples`` list gives each sample's
 ``file`` and ``identity``), the model it was made with (``model.npz`` unless the
 manifest's ``model.file`` says otherwise) and the sample files. A registration output
-directory holds one target per sample under ``targets/``, named as the sample file.
+directory holds one target per sample under ``targets/``, named as the sample file, and a
+``settings.json`` that records the data set (its path and its manifest's fingerprint) and
+the model's fingerprint.
+
+Manifest entries are confined to their data set: a ``file`` is a relative path inside it
+(no ``..``, not absolute) and no two entries share a file name (their targets are named by
+it).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from .fileio import write_json
 
@@ -26,7 +33,31 @@ def read_manifest(data_dir):
         raise ValueError(f"{path}: not a readable manifest ({exc})") from exc
     if not isinstance(manifest, dict) or not isinstance(manifest.get("samples"), list):
         raise ValueError(f"{path}: expected an object with a 'samples' list")
+    names = {}
+    for i, entry in enumerate(manifest["samples"]):
+        where = f"{path}: samples[{i}]"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where}: expected an object with 'file' and 'identity', got {type(entry).__name__}")
+        file, identity = entry.get("file"), entry.get("identity")
+        if not isinstance(file, str) or not file:
+            raise ValueError(f"{where}: 'file' must be a non-empty string, got {file!r}")
+        if not isinstance(identity, str) or not identity:
+            raise ValueError(f"{where}: 'identity' must be a non-empty string, got {identity!r}")
+        parts = PurePosixPath(file.replace("\\", "/"))
+        if parts.is_absolute() or ".." in parts.parts or Path(file).is_absolute():
+            raise ValueError(f"{where}: 'file' {file!r} must be a relative path inside the data set")
+        if parts.name in names:
+            raise ValueError(f"{where}: 'file' {file!r} has the same name as samples[{names[parts.name]}] "
+                             f"(targets are named by it)")
+        names[parts.name] = i
     return manifest
+
+
+def manifest_fingerprint(manifest):
+    """A hex digest of a manifest's samples (file and identity, in order): the same data set
+    wherever its directory is."""
+    rows = [[e["file"], e["identity"]] for e in manifest["samples"]]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
 
 
 def target_path(targets_dir, sample_file):
@@ -78,6 +109,33 @@ class Dataset:
     def with_targets(self):
         """The entries that have a target file."""
         return [e for e in self.entries if self.target_path(e).is_file()]
+
+    def check_targets(self, model_fingerprint=None):
+        """Refuse a registration output directory made from another data set or model.
+
+        Parameters
+        ----------
+        model_fingerprint : str, optional
+            :func:`d3dmm.model_io.model_fingerprint` of the model the targets will train.
+        """
+        path = self.targets / "settings.json"
+        if not path.is_file():
+            raise ValueError(f"{path}: no such file (is {self.targets} the output of d3dmm register?)")
+        try:
+            settings = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not a readable settings file ({exc})") from None
+        if not isinstance(settings, dict):
+            raise ValueError(f"{path}: expected a JSON object")
+        recorded = settings.get("data_manifest")
+        same = (recorded == manifest_fingerprint(self.manifest) if recorded is not None
+                else settings.get("data") == str(self.path.resolve()))
+        if not same:
+            raise ValueError(f"{self.targets}: targets registered from the data set {settings.get('data')}, not from "
+                             f"{self.path} (d3dmm register --data {self.path} makes its own)")
+        if model_fingerprint is not None and settings.get("model") != model_fingerprint:
+            raise ValueError(f"{self.targets}: targets registered with another model (fingerprint "
+                             f"{settings.get('model')}) than the one given ({model_fingerprint})")
 
 
 def guard_settings(path, settings, what, compare=None):

@@ -20,10 +20,10 @@ from .detector import LandmarkDetector
 from .face_detector import corrected_box, default_face_detector
 from .features import features_from_params
 from .fileio import NpzReader, save_npz
+from .landmark_fit import cascade_start
 from .landmarks import N_LANDMARKS
 from .model_io import model_from_arrays, model_to_arrays
 from .pose import WeakPerspectivePose
-from .posefit import fit_pose
 from .regressor import regressor_from_arrays
 from .result import FitResult
 
@@ -63,16 +63,18 @@ class Fitter:
         self._face_detector = face_detector
         self.landmarker = landmarker or detector
         self._constants = cascade.prepare(model)
-        self._mean_landmarks = model.landmarks()
 
     # -- fitting ---------------------------------------------------------------
-    def initial_pose(self, landmarks):
-        """The cascade's start: the mean shape's pose fitted to 2D landmarks."""
-        use = self.model.defined_landmarks
-        use = use[np.isfinite(landmarks[use]).all(axis=1)]
-        if len(use) < 4:
-            raise ValueError(f"landmarks: {len(use)} usable, need at least 4 the model defines")
-        return fit_pose(self._mean_landmarks[use], landmarks[use])
+    @property
+    def start(self):
+        """How the cascade starts from landmarks, as it was trained: ``{"kind", "sigma_mm"}``
+        (see :func:`d3dmm.landmark_fit.cascade_start`)."""
+        return self.meta.get("start", {"kind": "mean_shape", "sigma_mm": 0.0})
+
+    def initial_estimate(self, landmarks):
+        """The cascade's start from 2D landmarks: ``(alpha_std (n_shape,), pose)``."""
+        start = self.start
+        return cascade_start(self.model, landmarks, self.cascade.n_shape, start["kind"], start["sigma_mm"])
 
     def fit(self, image, landmarks=None, box=None):
         """Fit the model to one image.
@@ -103,7 +105,7 @@ class Fitter:
             landmarks = self.landmarker.detect(image, _checked_box(box, w, h))
         else:
             landmarks = _checked_landmarks(landmarks)
-        return self._run(image, np.zeros(self.cascade.n_shape), self.initial_pose(landmarks), landmarks)
+        return self._run(image, *self.initial_estimate(landmarks), landmarks)
 
     def fit_faces(self, image, max_faces=None):
         """Fit every face the face detector finds, in score order.
@@ -136,7 +138,7 @@ class Fitter:
         for face in faces[:max_faces]:
             box = face.box if correction is None else corrected_box(face.box, correction)
             landmarks = self.landmarker.detect(image, box)
-            out.append((face, self._run(image, np.zeros(self.cascade.n_shape), self.initial_pose(landmarks), landmarks)))
+            out.append((face, self._run(image, *self.initial_estimate(landmarks), landmarks)))
         return out
 
     @property

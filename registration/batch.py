@@ -18,7 +18,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
-from d3dmm.dataset import Dataset, guard_settings, target_path
+from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, target_path
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
 from d3dmm.sample import load_sample
@@ -125,6 +125,7 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     config = config or RegistrationConfig()
     config_dict = asdict(config)
     guard_settings(out_dir / "settings.json", {"data": str(data_dir.resolve()), "model": fingerprint,
+                                               "data_manifest": manifest_fingerprint(data.manifest),
                                                "registration": config_dict, "model_source": str(model_source or "given")},
                    f"{out_dir} holds targets made from other data, model or settings",
                    compare=("data", "model", "registration"))

@@ -23,6 +23,8 @@ stages = 2
 augmentations = 2
 detector_stages = 2
 detector_perturbations = 2
+min_identities = 2
+min_samples = 2
 [evaluation]
 folds = 3
 lambda_samples = 4

@@ -367,3 +367,36 @@ def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch
     own = Fitter(fitter.model, fitter.detector, fitter.cascade, {"box_corrections": {"high": learned}},
                  face_detector=detector)
     np.testing.assert_allclose(own.fit_faces(s.image)[0][1].alpha, own.fit(s.image, box=landmark_box(s.landmarks)).alpha)
+
+
+def test_cascade_starts_from_the_landmark_fit_it_was_trained_with(trained, tmp_path):
+    from d3dmm.landmark_fit import cascade_start, landmark_linear_fit, mean_shape_fit
+
+    fitter, _, test = trained
+    assert fitter.start == {"kind": "landmark_fit", "sigma_mm": 2.0}
+    s = load_sample(test / "samples" / "000000.npz")
+    r = fitter.fit(s.image, landmarks=s.landmarks)
+    k = fitter.cascade.n_shape
+    _, pose0 = mean_shape_fit(fitter.model, s.landmarks)
+    lam = (2.0 * np.exp(pose0.log_scale)) ** 2
+    alpha, pose = landmark_linear_fit(fitter.model, s.landmarks, lam=lam, n_components=k)
+    # The history's first entry is the start (alpha in mm, the cascade's k components).
+    np.testing.assert_allclose(r.history_alpha[0, :k], alpha[:k], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(r.history_pose[0][:6], pose.vector, rtol=1e-5, atol=1e-4)
+    assert np.abs(alpha[:k]).max() > 0.1
+    # A fitter file that does not record its start was trained from the mean shape.
+    fitter.meta.pop("start")
+    fitter.save(tmp_path / "old.npz")
+    old = Fitter.load(tmp_path / "old.npz")
+    assert old.start["kind"] == "mean_shape"
+    np.testing.assert_array_equal(old.fit(s.image, landmarks=s.landmarks).history_alpha[0], 0.0)
+    fitter.meta["start"] = {"kind": "landmark_fit", "sigma_mm": 2.0}
+    with pytest.raises(ValueError, match="cascade start: expected one of landmark_fit, mean_shape, got 'middle'"):
+        cascade_start(fitter.model, s.landmarks, k, "middle")
+
+
+def test_the_start_is_checked_in_the_config():
+    with pytest.raises(ValueError, match=r"\[cascade\] start: expected one of landmark_fit, mean_shape, got 'box'"):
+        CascadeConfig(start="box").validate("[cascade]")
+    with pytest.raises(ValueError, match=r"\[cascade\] start_sigma_mm: expected a value > 0, got nan"):
+        CascadeConfig(start_sigma_mm=float("nan")).validate("[cascade]")

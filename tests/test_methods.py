@@ -10,7 +10,7 @@ import pytest
 from d3dmm.config import load_config
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.result import FitResult
-from training.baselines import mean_shape_fit
+from d3dmm.landmark_fit import mean_shape_fit
 from training.cascade import learn_stages
 from training.crossval import bootstrap_ratio, crossval, summarise
 from training.methods import registry

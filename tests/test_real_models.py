@@ -115,7 +115,7 @@ def test_register_and_train_take_a_bfm_file_with_a_mapping(small_model, tmp_path
     config.write_text(f'[model]\npath = "{tmp_path / "bfm.h5"}"\nlandmarks = "{mapping}"\n'
                       "[data]\nheight = 240\nwidth = 320\npixels_per_mm = 0.9\n"
                       "[registration]\nstiffness = [2.0, 0.5]\nlandmark_weight = [1.0, 0.0]\n"
-                      "[cascade]\nstages = 1\naugmentations = 1\ndetector_stages = 1\ndetector_perturbations = 1\n")
+                      "[cascade]\nstages = 1\naugmentations = 1\ndetector_stages = 1\ndetector_perturbations = 1\nmin_samples = 6\n")
     ds = tmp_path / "ds"
     assert main(["synth", "--config", str(config), "--out", str(ds), "--identities", "6",
                  "--samples-per-identity", "1"]) == 0

@@ -23,8 +23,9 @@ from d3dmm.fitter import FITTER_FORMAT_VERSION, Fitter
 IDENTITIES = 150
 SAMPLES_PER_IDENTITY = 2
 SEED = 0
-# Bumped when what goes into the default fitter changes (3: the face detectors' box corrections).
-RECIPE = 3
+# Bumped when what goes into the default fitter changes (3: the face detectors' box corrections;
+# 4: the cascade starts from the landmark fit).
+RECIPE = 4
 
 
 def default_fitter_path():

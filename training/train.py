@@ -12,7 +12,7 @@ from d3dmm.canonical import landmark_box
 from d3dmm.config import CascadeConfig
 from d3dmm.dataset import Dataset
 from d3dmm.fitter import Fitter
-from d3dmm.posefit import fit_pose
+from d3dmm.landmark_fit import cascade_start
 from d3dmm.sample import load_image_and_landmarks, load_sample
 from d3dmm.targets import load_target
 
@@ -30,15 +30,18 @@ class TrainingImage:
     identity: str
 
 
-def load_training_set(data_dir, targets_dir=None, progress=True):
+def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
     """Samples of a data set and their regression targets.
 
     Parameters
     ----------
     data_dir : str or Path
     targets_dir : str or Path, optional
-        Registration results (``d3dmm register``); without it, the synthetic ground truth
-        (``alpha`` and ``pose`` in the samples) is used.
+        Registration results (``d3dmm register``) of this data set; without it, the
+        synthetic ground truth (``alpha`` and ``pose`` in the samples) is used.
+    model : MorphableModel, optional
+        The model the targets will train: targets registered with another model, or with
+        more coefficients than it has, are refused.
 
     Returns
     -------
@@ -46,9 +49,12 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
         Depth and ground truth are dropped on loading, so thousands fit in memory.
     targets : list of ((k,) float mm, WeakPerspectivePose)
     """
+    from d3dmm.model_io import model_fingerprint
     from d3dmm.pose import WeakPerspectivePose
 
     data = Dataset(data_dir, targets_dir)
+    if targets_dir is not None:
+        data.check_targets(None if model is None else model_fingerprint(model))
     samples, targets = [], []
     for entry in tqdm(data.entries, desc="load", unit="sample", disable=not progress):
         file = data.sample_path(entry)
@@ -57,12 +63,22 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
             if not path.is_file():
                 continue  # registration failed for this sample: it has no target
             t = load_target(path)
-            targets.append((t.alpha, t.pose))
-            samples.append(TrainingImage(*load_image_and_landmarks(file)))
+            if t.meta.get("identity") != entry["identity"]:
+                raise ValueError(f"{path}: the target of identity {t.meta.get('identity')!r}, but {file} is of "
+                                 f"{entry['identity']!r} (targets of another data set?)")
+            alpha = t.alpha
         else:
             sample = load_sample(file)
             if sample.alpha is None or sample.pose is None:
                 raise ValueError(f"{entry['file']}: no ground truth; pass the registration targets (--targets)")
+            alpha = sample.alpha
+        if model is not None and alpha.size > model.n_components:
+            raise ValueError(f"{path if targets_dir is not None else file}: {alpha.size} shape coefficients, the model "
+                             f"has {model.n_components}")
+        if targets_dir is not None:
+            targets.append((t.alpha, t.pose))
+            samples.append(TrainingImage(*load_image_and_landmarks(file)))
+        else:
             targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
             samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity))
     if not samples:
@@ -70,22 +86,33 @@ def load_training_set(data_dir, targets_dir=None, progress=True):
     return samples, targets
 
 
-def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift):
-    """Augmented starts: per sample, ``n`` disturbed boxes, detected landmarks, mean-shape pose.
+def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift, n_shape, start):
+    """Augmented starts: per sample, ``n`` disturbed boxes, detected landmarks, and the
+    cascade's start from them (:func:`d3dmm.landmark_fit.cascade_start`, ``start`` its
+    ``{"kind", "sigma_mm"}``).
 
     Returns
     -------
-    list of (sample index, landmarks (68, 2), WeakPerspectivePose)
+    list of (sample index, landmarks (68, 2), ((n_shape,) float std, WeakPerspectivePose))
     """
-    mean_lm = fitter_model.landmarks()
     out = []
     for i, s in enumerate(samples):
         box = landmark_box(s.landmarks[detector.indices])
         for _ in range(n):
             lm = detector.detect(s.image, disturb_box(box, rng, box_scale, box_shift))
-            use = detector.indices[np.isin(detector.indices, fitter_model.defined_landmarks)]
-            out.append((i, lm, fit_pose(mean_lm[use], lm[use])))
+            out.append((i, lm, cascade_start(fitter_model, lm, n_shape, start["kind"], start["sigma_mm"])))
     return out
+
+
+def check_training_size(samples, config):
+    """Refuse a training set below ``[cascade] min_identities`` or ``min_samples``: with too few
+    identities to hold some out, lambda and the stop are chosen on nothing and the fitter
+    predicts nonsense."""
+    identities = len({s.identity for s in samples})
+    if identities < config.min_identities or len(samples) < config.min_samples:
+        raise ValueError(f"training set: {identities} identities and {len(samples)} samples; training needs at least "
+                         f"{config.min_identities} identities and {config.min_samples} samples "
+                         f"([cascade] min_identities, min_samples)")
 
 
 def train_detector(samples, config=None):
@@ -123,21 +150,23 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
     """
     c = config or CascadeConfig()
     check_updater(c.updater)  # before any work
+    check_training_size(samples, c)
     rng = np.random.default_rng(c.seed)
     t0 = time.perf_counter()
     if detector is None:
         detector, detector_report = train_detector(samples, c)
     t1 = time.perf_counter()
-    starts = initialisations(model, detector, samples, c.augmentations, rng, c.box_scale, c.box_shift)
-    t2 = time.perf_counter()
     k = min(c.shape_components, model.n_components)
+    start = {"kind": c.start, "sigma_mm": c.start_sigma_mm}
+    starts = initialisations(model, detector, samples, c.augmentations, rng, c.box_scale, c.box_shift, k, start)
+    t2 = time.perf_counter()
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
                              features=c.features, updater=c.updater, per_parameter=c.per_parameter,
                              photometric=c.photometric, progress=progress)
     trainer.fit(
         model,
         [samples[i].image for i, _, _ in starts],
-        [(np.zeros(k), pose) for _, _, pose in starts],
+        [first for _, _, first in starts],
         [(targets[i][0][:k] / model.std[:k], targets[i][1]) for i, _, _ in starts],
         np.array([lm for _, lm, _ in starts]),
         [samples[i].identity for i, _, _ in starts],
@@ -149,5 +178,5 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
         "samples": len(samples), "augmented_samples": len(starts),
         "detector_seconds": t1 - t0, "initialisation_seconds": t2 - t1, "cascade_seconds": t3 - t2,
     }
-    fitter = Fitter(model, detector, trainer.cascade_, meta={"config": asdict(c), "training": report})
+    fitter = Fitter(model, detector, trainer.cascade_, meta={"config": asdict(c), "training": report, "start": start})
     return fitter, report

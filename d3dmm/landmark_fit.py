@@ -1,16 +1,19 @@
-"""Landmark-based baselines the discriminative fitter is compared with.
+"""Shape and pose from 2D landmarks: the landmark-based baselines and the cascade's start.
 
 - :func:`landmark_linear_fit`: pose from the landmarks, then shape by prior-regularised
-  linear least squares on the 2D landmarks (Aldrian and Smith, PAMI 2013), alternated a
-  few times. ``lam`` is the landmarks' noise variance in px^2.
+  linear least squares on the 2D landmarks (Aldrian and Smith, PAMI 2013). ``lam`` is the
+  landmarks' noise variance in px^2.
 - :func:`mean_shape_fit`: the mean shape with the landmark pose.
+- :func:`cascade_start`: where the cascade starts from the landmarks, as the paper has it
+  ("the landmarks ... initialize pose and shape parameters"): the landmark fit, its prior
+  weighted by a landmark noise given in mm so that it holds at any image scale.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.posefit import fit_pose
+from .posefit import fit_pose
 
 
 def _usable(model, landmarks):
@@ -30,7 +33,7 @@ def mean_shape_fit(model, landmarks):
     return np.zeros(model.n_components), fit_pose(model.landmarks()[use], landmarks[use])
 
 
-def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations=10):
+def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations=10, pose=None):
     """Shape and pose from 2D landmarks.
 
     The pose starts from the mean shape. Shape (linear in the landmarks for a fixed pose,
@@ -46,14 +49,16 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         Landmark noise variance (the prior's weight).
     n_components : int, optional
     iterations : int
+    pose : WeakPerspectivePose, optional
+        The mean shape's pose from these landmarks (:func:`mean_shape_fit`), when known.
 
     Returns
     -------
     alpha : (k,) float, mm (all model components; those not fitted are 0)
     pose : WeakPerspectivePose
     """
-    from d3dmm.pose import WeakPerspectivePose
-    from d3dmm.rotation import matrix_to_rotvec, rotvec_to_matrix
+    from .pose import WeakPerspectivePose
+    from .rotation import matrix_to_rotvec, rotvec_to_matrix
 
     landmarks, use = _usable(model, landmarks)
     k = model.n_components if n_components is None else min(n_components, model.n_components)
@@ -62,7 +67,8 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     mean = sub.mean
     target = landmarks[use]
     prior = lam / model.variances[:k]
-    pose = fit_pose(mean, target)
+    if pose is None:
+        pose = fit_pose(mean, target)
     log_s, rot, t = pose.log_scale, pose.rotation, np.array([pose.tx, pose.ty])
     alpha = np.zeros(k)
     n = len(use)
@@ -91,3 +97,39 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     full = np.zeros(model.n_components)
     full[:k] = alpha
     return full, WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]), 0.0)
+
+
+START_KINDS = ("landmark_fit", "mean_shape")
+
+
+def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
+    """The cascade's starting estimate from 2D landmarks.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    landmarks : (68, 2) float, px; NaN where unknown
+    n_shape : int
+        Shape coefficients the cascade regresses.
+    kind : {"landmark_fit", "mean_shape"}
+        ``landmark_fit``: :func:`landmark_linear_fit` of the first ``n_shape`` components;
+        ``mean_shape``: the mean shape with the landmark pose (fitter files that do not record their start).
+    sigma_mm : float, mm
+        The landmarks' noise on the face (``landmark_fit``): the prior's weight is
+        ``(sigma_mm * s)^2`` px^2, with ``s`` the mean shape's pose scale in px per mm.
+
+    Returns
+    -------
+    alpha_std : (n_shape,) float, standard deviations
+    pose : WeakPerspectivePose, px
+    """
+    alpha, pose = mean_shape_fit(model, landmarks)
+    k = min(n_shape, model.n_components)
+    if kind == "landmark_fit":
+        alpha, pose = landmark_linear_fit(model, landmarks, lam=(sigma_mm * np.exp(pose.log_scale)) ** 2,
+                                          n_components=k, pose=pose)
+    elif kind != "mean_shape":
+        raise ValueError(f"cascade start: expected one of {', '.join(START_KINDS)}, got {kind!r}")
+    out = np.zeros(n_shape)
+    out[:k] = alpha[:k] / model.std[:k]
+    return out, pose
