@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -153,7 +154,7 @@ def _cmd_fit(args):
             raise ValueError(f"--box: expected 4 comma-separated numbers X0,Y0,X1,Y1, got {args.box!r}")
     # Every photo's header first: a bad or huge file is reported before a fitter is loaded or built.
     failed, images = 0, []
-    for path in args.images:
+    for path in dict.fromkeys(args.images):  # the same file given twice is fitted once
         try:
             if not str(path).endswith(".npz"):
                 check_image_file(path, args.max_pixels)
@@ -182,9 +183,12 @@ def _cmd_fit(args):
             landmarkers[kind] = make_landmarker(name, fitter.detector)
         return landmarkers[kind]
 
-    for path in images:
-        stem = out / Path(path).stem
+    from .fileio import output_stems
+
+    for path, rel in zip(images, output_stems(images)):
+        stem = out / rel
         try:
+            _check_earlier_output(stem, path)
             image_box = box
             truth = ""
             if str(path).endswith(".npz"):
@@ -214,7 +218,8 @@ def _cmd_fit(args):
                     faces = [faces[args.face]]
             for k, (face, result) in enumerate(faces):
                 name = stem if len(faces) == 1 else stem.with_name(f"{stem.name}_face{k}")
-                info = {"image": str(path), "landmarker": getattr(fitter.landmarker, "name", "?")}
+                info = {"image": str(path), "image_path": os.path.abspath(path),
+                        "landmarker": getattr(fitter.landmarker, "name", "?")}
                 if face is not None:
                     info.update(box=list(face.box), score=face.score,
                                 face_detector=getattr(fitter.face_detector, "name", "?"))
@@ -230,6 +235,20 @@ def _cmd_fit(args):
             failed += 1
             print(f"{path}: error: {exc}", file=sys.stderr)
     return EXIT_FAILED if failed else EXIT_NO_FACE if no_face else 0
+
+
+def _check_earlier_output(stem, path):
+    """Refuse to write over an earlier run's output of another input (a rerun of the same
+    input replaces its own)."""
+    for name in (stem, stem.with_name(f"{stem.name}_face0")):
+        record = name.with_name(name.name + ".json")
+        if record.is_file():
+            try:
+                earlier = json.loads(record.read_text()).get("image_path")
+            except (OSError, ValueError, AttributeError):
+                earlier = None
+            if earlier is not None and earlier != os.path.abspath(path):
+                raise ValueError(f"{record}: the output of {earlier} from an earlier run; use another --out")
 
 
 def _cmd_crossval(args):

@@ -54,10 +54,11 @@ def read_manifest(data_dir):
 
 
 def manifest_fingerprint(manifest):
-    """A hex digest of a manifest's samples (file and identity, in order): the same data set
-    wherever its directory is."""
-    rows = [[e["file"], e["identity"]] for e in manifest["samples"]]
-    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
+    """A hex digest of a manifest's samples (each entry, in order: file, identity and the
+    per-sample numbers synthesis records) and its ``data`` settings: the same data set
+    wherever its directory is, and another one for another seed."""
+    content = {"data": manifest.get("data"), "samples": manifest["samples"]}
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def target_path(targets_dir, sample_file):

@@ -133,6 +133,40 @@ class NpzReader:
             raise ValueError(f"{self.path}: field {name!r} is not valid JSON ({exc})") from exc
 
 
+def output_stems(paths):
+    """Unique output names for a batch of input files, without suffix.
+
+    Each input's own stem when they are all different (``photos/a.jpg`` -> ``a``); else, for
+    the inputs whose stems collide, their path relative to the inputs' common folder
+    (``x/0.npz`` and ``y/0.npz`` -> ``x/0``, ``y/0``), with the suffix kept where that still
+    collides (``a.jpg``, ``a.png`` -> ``a_jpg``, ``a_png``). The same file given twice is
+    one output.
+
+    Parameters
+    ----------
+    paths : list of str or Path
+
+    Returns
+    -------
+    list of Path
+        Relative, one per input.
+    """
+    full = [Path(os.path.abspath(p)) for p in paths]
+    stems = [Path(p.stem) for p in full]
+    if len(set(zip(stems, full))) == len(set(stems)) or len(full) < 2:
+        return stems
+    root = Path(os.path.commonpath([str(p.parent) for p in full]))
+    out = []
+    for p, stem in zip(full, stems):
+        clash = any(q != p and Path(q.stem) == stem for q in full)
+        out.append(p.relative_to(root).with_suffix("") if clash else stem)
+    first = list(out)
+    for i, (p, name) in enumerate(zip(full, first)):
+        if any(q != p and other == name for q, other in zip(full, first)):
+            out[i] = name.with_name(f"{name.name}_{p.suffix.lstrip('.') or 'file'}")
+    return out
+
+
 def shape_matches(actual, expected):
     return len(actual) == len(expected) and all(e is None or a == e for a, e in zip(actual, expected))
 

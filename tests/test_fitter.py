@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -400,3 +401,29 @@ def test_the_start_is_checked_in_the_config():
         CascadeConfig(start="box").validate("[cascade]")
     with pytest.raises(ValueError, match=r"\[cascade\] start_sigma_mm: expected a value > 0, got nan"):
         CascadeConfig(start_sigma_mm=float("nan")).validate("[cascade]")
+
+
+def test_a_batch_names_its_outputs_uniquely_and_keeps_earlier_runs(trained, tmp_path, capsys):
+    from d3dmm.cli import EXIT_FAILED, main
+    from d3dmm.fileio import output_stems
+
+    fitter, _, test = trained
+    fitter.save(tmp_path / "f.npz")
+    for folder, sample in (("x", "000000.npz"), ("y", "000001.npz")):
+        (tmp_path / folder).mkdir()
+        shutil.copy(test / "samples" / sample, tmp_path / folder / "000000.npz")
+    x, y = str(tmp_path / "x" / "000000.npz"), str(tmp_path / "y" / "000000.npz")
+    out = tmp_path / "out"
+    assert main(["fit", x, y, x, "--fitter", str(tmp_path / "f.npz"), "--out", str(out)]) == 0
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.json") if "depth" not in p.name) == \
+        ["x/000000.json", "y/000000.json"]
+    assert json.loads((out / "y" / "000000.json").read_text())["image_path"] == y
+    # A rerun of the same job replaces its outputs; another input under an earlier output's name is refused.
+    assert main(["fit", x, "--fitter", str(tmp_path / "f.npz"), "--out", str(tmp_path / "one")]) == 0
+    assert main(["fit", x, "--fitter", str(tmp_path / "f.npz"), "--out", str(tmp_path / "one")]) == 0
+    capsys.readouterr()
+    assert main(["fit", y, "--fitter", str(tmp_path / "f.npz"), "--out", str(tmp_path / "one")]) == EXIT_FAILED
+    assert (f"{tmp_path / 'one' / '000000.json'}: the output of {x} from an earlier run; use another --out"
+            in capsys.readouterr().err)
+    assert json.loads((tmp_path / "one" / "000000.json").read_text())["image_path"] == x
+    assert [p.as_posix() for p in output_stems(["p/a.jpg", "p/a.png", "q/b.jpg"])] == ["p/a_jpg", "p/a_png", "b"]

@@ -1,0 +1,116 @@
+"""Hostile input: wrongly paired training inputs, too little training data, manifests that
+reach outside their data set. Each is refused with a message naming what is wrong."""
+
+import json
+import shutil
+
+import pytest
+
+from d3dmm.cli import main
+from d3dmm.dataset import Dataset
+
+CONFIG = ("[model]\nidentities = 20\nspacing_mm = 3.0\n"
+          "[data]\nheight = 240\nwidth = 320\npixels_per_mm = 0.9\n"
+          "[registration]\nstiffness = [2.0, 0.5]\nlandmark_weight = [1.0, 0.0]\n"
+          "[cascade]\nstages = 1\naugmentations = 1\ndetector_stages = 1\ndetector_perturbations = 1\n")
+
+
+@pytest.fixture(scope="module")
+def registered(tmp_path_factory):
+    """Two data sets of the same size and model (seeds 1 and 2), each registered."""
+    root = tmp_path_factory.mktemp("pairs")
+    config = root / "c.toml"
+    config.write_text(CONFIG)
+    for name, seed in (("a", "1"), ("b", "2")):
+        assert main(["synth", "--config", str(config), "--out", str(root / name), "--identities", "6",
+                     "--samples-per-identity", "2", "--seed", seed]) == 0
+        assert main(["register", "--config", str(config), "--data", str(root / name),
+                     "--out", str(root / f"reg_{name}")]) == 0
+    return root, config
+
+
+def _train(root, config, data, targets, *extra):
+    return main(["train", "--config", str(config), "--data", str(root / data), "--targets", str(root / targets),
+                 "--out", str(root / "f.npz"), *extra])
+
+
+def test_targets_of_another_data_set_are_refused(registered, capsys):
+    root, config = registered
+    capsys.readouterr()
+    assert _train(root, config, "a", "reg_b") == 2
+    err = capsys.readouterr().err
+    assert f"targets registered from the data set {(root / 'b').resolve()}, not from {root / 'a'}" in err
+    assert not (root / "f.npz").exists()
+
+
+def test_a_moved_data_set_keeps_its_targets(registered, tmp_path, capsys):
+    root, config = registered
+    shutil.copytree(root / "a", tmp_path / "a")
+    shutil.copytree(root / "reg_a", tmp_path / "reg_a")
+    assert _train(tmp_path, config, "a", "reg_a") == 0
+    assert (tmp_path / "f.npz").is_file()
+
+
+def test_a_target_of_another_identity_is_refused(registered, tmp_path, capsys):
+    root, config = registered
+    shutil.copytree(root / "a", tmp_path / "a")
+    shutil.copytree(root / "reg_a", tmp_path / "reg_a")
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    first, other = manifest["samples"][0], next(e for e in manifest["samples"]
+                                                if e["identity"] != manifest["samples"][0]["identity"])
+    name = lambda e: e["file"].split("/")[-1]  # noqa: E731
+    targets = tmp_path / "reg_a" / "targets"
+    shutil.copy(targets / name(other), targets / name(first))
+    capsys.readouterr()
+    assert _train(tmp_path, config, "a", "reg_a") == 2
+    err = capsys.readouterr().err
+    assert (f"{targets / name(first)}: the target of identity {other['identity']!r}, but "
+            f"{tmp_path / 'a' / first['file']} is of {first['identity']!r}") in err
+
+
+def test_targets_of_another_model_are_refused(registered, tmp_path, capsys):
+    root, config = registered
+    other = tmp_path / "other.toml"
+    other.write_text(CONFIG.replace("identities = 20", "identities = 12"))
+    assert main(["model", "--config", str(other), "--out", str(tmp_path / "m.npz")]) == 0
+    capsys.readouterr()
+    assert _train(root, config, "a", "reg_a", "--model", str(tmp_path / "m.npz")) == 2
+    assert f"{root / 'reg_a'}: targets registered with another model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("min_identities", 7, "training set: 6 identities and 12 samples; training needs at least 7 identities and 10 "
+                          "samples ([cascade] min_identities, min_samples)"),
+    ("min_samples", 13, "training set: 6 identities and 12 samples; training needs at least 5 identities and 13 "
+                        "samples ([cascade] min_identities, min_samples)"),
+])
+def test_too_small_a_training_set_is_refused(registered, tmp_path, capsys, key, value, message):
+    root, _ = registered
+    config = tmp_path / "c.toml"
+    config.write_text(CONFIG + f"{key} = {value}\n")
+    capsys.readouterr()
+    assert _train(root, config, "a", "reg_a") == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"file": "../b/samples/000000.npz", "identity": "x"}, "'file' '../b/samples/000000.npz' must be a relative "
+                                                           "path inside the data set"),
+    ({"file": "/etc/passwd", "identity": "x"}, "'file' '/etc/passwd' must be a relative path inside the data set"),
+    ({"file": "copy/000001.npz", "identity": "x"}, "'file' 'copy/000001.npz' has the same name as samples[1] (targets are named by it)"),
+    ({"identity": "x"}, "'file' must be a non-empty string, got None"),
+    ({"file": 3, "identity": "x"}, "'file' must be a non-empty string, got 3"),
+    ({"file": "samples/x.npz", "identity": ["x"]}, "'identity' must be a non-empty string, got ['x']"),
+    ("samples/x.npz", "expected an object with 'file' and 'identity', got str"),
+])
+def test_manifest_entries_are_confined_to_their_data_set(registered, tmp_path, entry, message):
+    root, _ = registered
+    shutil.copytree(root / "a", tmp_path / "a")
+    path = tmp_path / "a" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["samples"].append(entry)
+    path.write_text(json.dumps(manifest))
+    n = len(manifest["samples"]) - 1
+    with pytest.raises(ValueError) as info:
+        Dataset(tmp_path / "a")
+    assert str(info.value) == f"{path}: samples[{n}]: {message}"
