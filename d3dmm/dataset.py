@@ -111,6 +111,14 @@ class Dataset:
         """The entries that have a target file."""
         return [e for e in self.entries if self.target_path(e).is_file()]
 
+    def made_from(self, settings):
+        """Whether a registration's ``settings`` record this data set: its manifest's
+        fingerprint, or (settings from before it was recorded) its path."""
+        recorded = settings.get("data_manifest")
+        if recorded is not None:
+            return recorded == manifest_fingerprint(self.manifest)
+        return settings.get("data") == str(self.path.resolve())
+
     def check_targets(self, model_fingerprint=None):
         """Refuse a registration output directory made from another data set or model.
 
@@ -128,10 +136,7 @@ class Dataset:
             raise ValueError(f"{path}: not a readable settings file ({exc})") from None
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: expected a JSON object")
-        recorded = settings.get("data_manifest")
-        same = (recorded == manifest_fingerprint(self.manifest) if recorded is not None
-                else settings.get("data") == str(self.path.resolve()))
-        if not same:
+        if not self.made_from(settings):
             raise ValueError(f"{self.targets}: targets registered from the data set {settings.get('data')}, not from "
                              f"{self.path} (d3dmm register --data {self.path} makes its own)")
         if model_fingerprint is not None and settings.get("model") != model_fingerprint:

@@ -8,6 +8,7 @@ on; ``OUT/summary.json`` gives counts, failures, mean residuals and time.
 
 from __future__ import annotations
 
+import json
 import time
 import traceback
 from contextlib import nullcontext
@@ -22,7 +23,7 @@ from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, target_
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
 from d3dmm.sample import load_sample
-from d3dmm.targets import Target, save_target
+from d3dmm.targets import Target, load_target, save_target
 
 from .register import register
 
@@ -81,6 +82,15 @@ def truth_errors(model, fitted, truth):
             "target_error_all_max_mm": float(d.max())}
 
 
+def _complete_target(path):
+    """Whether a target file exists and loads (one left corrupt by a crash is redone)."""
+    try:
+        load_target(path)
+    except ValueError:
+        return False
+    return True
+
+
 def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, scheduler=None, progress=True,
                      model_source=None):
     """Register every sample of a data set.
@@ -124,15 +134,23 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     model_path = own_path if same else out_dir / "model.npz"
     config = config or RegistrationConfig()
     config_dict = asdict(config)
-    guard_settings(out_dir / "settings.json", {"data": str(data_dir.resolve()), "model": fingerprint,
-                                               "data_manifest": manifest_fingerprint(data.manifest),
-                                               "registration": config_dict, "model_source": str(model_source or "given")},
-                   f"{out_dir} holds targets made from other data, model or settings",
-                   compare=("data", "model", "registration"))
+    refusal = f"{out_dir} holds targets made from other data, model or settings"
+    settings_path = out_dir / "settings.json"
+    if settings_path.is_file():  # the same data set, wherever it now is
+        try:
+            earlier = json.loads(settings_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{settings_path}: not a readable settings file ({exc})") from None
+        if not isinstance(earlier, dict) or not data.made_from(earlier):
+            raise ValueError(f"{settings_path}: {refusal}; use a new --out directory")
+    guard_settings(settings_path, {"data": str(data_dir.resolve()), "model": fingerprint,
+                                   "data_manifest": manifest_fingerprint(data.manifest),
+                                   "registration": config_dict, "model_source": str(model_source or "given")},
+                   refusal, compare=("model", "registration"))
     if model_path != own_path and not model_path.is_file():
         save_model_npz(model, model_path)
     samples = data.sample_paths()
-    todo = [s for s in samples if not target_path(out_dir, s).is_file()]
+    todo = [s for s in samples if not _complete_target(target_path(out_dir, s))]
     start = time.perf_counter()
     records = []
     single = n_jobs != 1 or scheduler is not None

@@ -79,8 +79,11 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     kept = out / "folds" / "fold00.json"
     stamp = kept.stat().st_mtime_ns
     (out / "folds" / "fold01.json").unlink()
+    (out / "folds" / "fold02.json").write_text('{"samples": [')  # left half-written by a crash
     crossval(config, out, progress=False)
     assert kept.stat().st_mtime_ns == stamp and (out / "folds" / "fold01.json").is_file()
+    again = json.loads((out / "results.json").read_text())["samples"]
+    assert [(r["sample"], r["ours"]["face"]) for r in again] == [(r["sample"], r["ours"]["face"]) for r in results["samples"]]
     config.evaluation.folds = 4
     with pytest.raises(ValueError, match="other settings"):
         crossval(config, out, progress=False)

@@ -114,3 +114,24 @@ def test_manifest_entries_are_confined_to_their_data_set(registered, tmp_path, e
     with pytest.raises(ValueError) as info:
         Dataset(tmp_path / "a")
     assert str(info.value) == f"{path}: samples[{n}]: {message}"
+
+
+def test_a_corrupt_sample_or_target_left_by_a_crash_is_redone_on_resume(registered, tmp_path, capsys):
+    from d3dmm.sample import load_sample
+    from d3dmm.targets import load_target
+
+    root, config = registered
+    shutil.copytree(root / "a", tmp_path / "a")
+    shutil.copytree(root / "reg_a", tmp_path / "reg_a")
+    sample, target = tmp_path / "a" / "samples" / "000003.npz", tmp_path / "reg_a" / "targets" / "000003.npz"
+    sample.write_bytes(sample.read_bytes()[:1000])
+    target.write_bytes(b"PK\x03\x04 not a zip")
+    assert main(["synth", "--config", str(config), "--out", str(tmp_path / "a"), "--identities", "6",
+                 "--samples-per-identity", "2", "--seed", "1"]) == 0
+    again, reference = load_sample(sample), load_sample(root / "a" / "samples" / "000003.npz")
+    assert (again.image == reference.image).all() and again.identity == reference.identity
+    capsys.readouterr()
+    assert main(["register", "--config", str(config), "--data", str(tmp_path / "a"), "--out", str(tmp_path / "reg_a")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["registered"] == 1 and summary["skipped_existing"] == 11
+    assert load_target(target).meta["identity"] == reference.identity

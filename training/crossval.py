@@ -326,6 +326,15 @@ def report_markdown(summary, title, figures=(), skipped=None):
     return "\n".join(lines) + "\n"
 
 
+def _fold_rows(path):
+    """A finished fold's rows, or None when its file is missing or unreadable (redone)."""
+    try:
+        rows = json.loads(path.read_text())["samples"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return rows if isinstance(rows, list) else None
+
+
 def crossval(config, out, progress=True):
     """Run the cross-validation of ``config`` into ``out`` (data, targets, folds, results).
 
@@ -357,11 +366,13 @@ def crossval(config, out, progress=True):
     rows = []
     for fold in tqdm(range(config.evaluation.folds), desc="folds", disable=not progress):
         path = out / "folds" / f"fold{fold:02d}.json"
-        if not path.is_file():
-            # The fits first: a fold counts as done only once its JSON exists.
+        done = _fold_rows(path)
+        if done is None:
+            # The fits first: a fold counts as done only once its JSON exists (and reads).
             write_json(path, run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed,
                                       fits_path=out / "folds" / f"fold{fold:02d}_fits.npz", methods=classes))
-        rows.extend(json.loads(path.read_text())["samples"])
+            done = _fold_rows(path)
+        rows.extend(done)
     names = [cls.name for cls in classes]
     result = summarise(rows, config.evaluation.bootstrap, config.evaluation.seed, names)
     from .plots import ced_plots, sample_figure

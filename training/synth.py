@@ -23,7 +23,7 @@ from d3dmm.fileio import write_json
 from d3dmm.model_io import cached_model, save_model_npz
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.render import MeshRenderer, set_raycast_threads
-from d3dmm.sample import Sample, save_sample
+from d3dmm.sample import Sample, load_sample, save_sample
 
 from .defects import add_depth_noise, defect_flags
 from .faces import IdentitySource
@@ -117,9 +117,14 @@ def _sample_path(out, index):
     return Path(out) / "samples" / f"{index:06d}.npz"
 
 
-def _read_meta(path):
-    with np.load(path, allow_pickle=False) as data:
-        return json.loads(str(data["meta"]))
+def _complete_meta(path):
+    """The meta of a sample file that exists and loads in full, else None."""
+    if not path.is_file():
+        return None
+    try:
+        return load_sample(path).meta
+    except ValueError:
+        return None
 
 
 def _generate(out, model_path, data_dict, indices, previews, single_thread):
@@ -138,9 +143,8 @@ def _generate_chunk(out, model, data, indices, previews):
     for index in indices:
         path = _sample_path(out, index)
         try:
-            if path.is_file():
-                meta = _read_meta(path)
-            else:
+            meta = _complete_meta(path)  # a sample left corrupt by an earlier crash is made again
+            if meta is None:
                 sample = make_sample(model, identities, data, index)
                 save_sample(sample, path, compress=data.compress)
                 meta = sample.meta
