@@ -83,8 +83,9 @@ def check_image(image):
         non-finite or outside [0, 1].
     """
     image = np.asarray(image)
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
-        raise ValueError(f"image: expected (H, W) grey or (H, W, 3) RGB, got shape {image.shape}")
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+        alpha = " (drop the alpha channel)" if image.ndim == 3 and image.shape[2] == 4 else ""
+        raise ValueError(f"image: expected (H, W) grey or (H, W, 3) RGB{alpha}, got shape {image.shape}")
     if image.shape[0] < 8 or image.shape[1] < 8:
         raise ValueError(f"image: too small ({image.shape[1]}x{image.shape[0]} px)")
     if image.dtype == np.uint8:

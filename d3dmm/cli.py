@@ -387,10 +387,19 @@ def build_parser():
     return parser
 
 
+# What each command's --out is.
+OUTPUT_KINDS = {"synth": "dir", "model": "file", "register": "dir", "train": "file", "fit": "dir",
+                "crossval": "dir", "learning-curve": "dir", "evaluate": "dir"}
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "out", None) and args.command in OUTPUT_KINDS:
+            from .fileio import check_writable
+
+            check_writable(args.out, OUTPUT_KINDS[args.command])  # before any long work
         return args.func(args)
     except (ValueError, OSError) as exc:
         if args.debug:

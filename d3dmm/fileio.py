@@ -43,6 +43,40 @@ def atomic_path(path, suffix=None):
         raise
 
 
+def check_writable(path, kind, option="--out"):
+    """Check before long work that ``path`` can be written: a file (``kind="file"``) or a
+    directory (``kind="dir"``, made if missing), with a clear ``ValueError`` otherwise.
+
+    Parameters
+    ----------
+    path : str or Path
+    kind : {"file", "dir"}
+    option : str
+        Named in the message.
+    """
+    path = Path(path)
+    if kind == "file":
+        if path.is_dir():
+            raise ValueError(f"{option} {path}: is a directory, expected a file")
+        folder = path.parent
+    else:
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"{option} {path}: is a file, expected a directory")
+        folder = path
+    # Nothing is made here: the nearest existing folder must take a new file.
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        if not existing.is_dir():
+            raise NotADirectoryError(20, "not a directory", str(existing))
+        fd, probe = tempfile.mkstemp(dir=existing, prefix=".d3dmm-write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{option} {path}: cannot write in {existing} ({exc.strerror or exc})") from None
+
+
 def save_npz(path, arrays, compress=False):
     """Write a dict of arrays to ``path`` atomically (no pickled objects)."""
     for name, value in arrays.items():

@@ -98,11 +98,10 @@ class Fitter:
             When no box is given and the face detector finds no face.
         """
         image = check_image(image)
-        h, w = image.shape[:2]
         if landmarks is None:
             if box is None:
                 return self.fit_faces(image, max_faces=1)[0][1]
-            landmarks = self.landmarker.detect(image, _checked_box(box, w, h))
+            landmarks = self.landmarker.detect(image, _checked_box(box, image))
         else:
             landmarks = _checked_landmarks(landmarks)
         return self._run(image, *self.initial_estimate(landmarks), landmarks)
@@ -260,7 +259,15 @@ def _checked_landmarks(landmarks):
     return landmarks
 
 
-def _checked_box(box, width, height):
+# A face box must be at least this many pixels a side (the landmarker's features need it)
+# and at most this many times the image's larger side.
+MIN_BOX_PX = 16
+MAX_BOX_TIMES_IMAGE = 2.0
+
+
+def _checked_box(box, image):
+    """A face box that lies on the image, is face-sized and holds something but one grey."""
+    height, width = image.shape[:2]
     box = tuple(float(v) for v in box)
     if len(box) != 4 or not all(np.isfinite(box)):
         raise ValueError(f"box: expected 4 finite numbers (x0, y0, x1, y1), got {box}")
@@ -269,4 +276,12 @@ def _checked_box(box, width, height):
         raise ValueError(f"box: expected x1 > x0 and y1 > y0, got {box}")
     if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
         raise ValueError(f"box: {box} lies outside the {width}x{height} image")
+    side = min(x1 - x0, y1 - y0)
+    if side < MIN_BOX_PX or max(x1 - x0, y1 - y0) > MAX_BOX_TIMES_IMAGE * max(width, height):
+        raise ValueError(f"box: {box} is not face-sized: expected sides of {MIN_BOX_PX} px to "
+                         f"{MAX_BOX_TIMES_IMAGE:g} times the {width}x{height} image's larger side")
+    region = image[max(int(y0), 0) : int(np.ceil(y1)), max(int(x0), 0) : int(np.ceil(x1))]
+    scale = 255.0 if image.dtype == np.uint8 else 1.0
+    if float(region.max()) - float(region.min()) < 2.0 * scale / 255.0:
+        raise ValueError(f"box: the image is blank inside {box} (one grey level): no face to fit")
     return box

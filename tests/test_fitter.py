@@ -133,6 +133,12 @@ def test_result_outputs(trained):
         ({"landmarks": np.zeros((5, 2))}, r"expected shape \(68, 2\)"),
         ({"landmarks": np.full((68, 2), np.nan)}, "0 usable"),
         ({"image": np.full((50, 50), 2.0)}, r"values in \[0, 1\]"),
+        ({"image": np.zeros((240, 320, 4), np.uint8)},
+         r"image: expected \(H, W\) grey or \(H, W, 3\) RGB \(drop the alpha channel\), got shape \(240, 320, 4\)"),
+        ({"image": np.zeros((240, 320, 3), np.uint8)}, r"box: the image is blank inside .* \(one grey level\): no face to fit"),
+        ({"box": (100, 100, 100.5, 100.5)}, r"box: \(100.0, 100.0, 100.5, 100.5\) is not face-sized: expected sides of "
+                                             r"16 px to 2 times the 320x240 image's larger side"),
+        ({"box": (0, 0, 1e9, 1e9)}, "is not face-sized"),
     ],
 )
 def test_bad_fit_input(trained, kwargs, message):

@@ -135,3 +135,26 @@ def test_a_corrupt_sample_or_target_left_by_a_crash_is_redone_on_resume(register
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["registered"] == 1 and summary["skipped_existing"] == 11
     assert load_target(target).meta["identity"] == reference.identity
+
+
+@pytest.mark.parametrize("command, kind", [("synth", "dir"), ("model", "file"), ("register", "dir"), ("train", "file"),
+                                           ("fit", "dir"), ("crossval", "dir"), ("evaluate", "dir"),
+                                           ("learning-curve", "dir")])
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command, kind):
+    from d3dmm.cli import OUTPUT_KINDS
+
+    assert OUTPUT_KINDS[command] == kind
+    args = {"synth": [], "model": [], "register": ["--data", str(tmp_path)], "train": ["--data", str(tmp_path)],
+            "fit": [str(tmp_path / "x.png")], "crossval": [], "evaluate": ["--fitter", "f.npz", "--data", str(tmp_path)],
+            "learning-curve": []}[command]
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "a_dir").mkdir()
+    wrong = tmp_path / ("a_dir" if kind == "file" else "a_file")
+    assert main([command, *args, "--out", str(wrong)]) == 2
+    expected = "is a directory, expected a file" if kind == "file" else "is a file, expected a directory"
+    assert f"d3dmm {command}: error: --out {wrong}: {expected}" in capsys.readouterr().err
+    # Under a file, nothing can be made (a read-only directory is not refused to root).
+    blocked = tmp_path / "a_file" / "out"
+    assert main([command, *args, "--out", str(blocked)]) == 2
+    assert f"--out {blocked}: cannot write in {tmp_path / 'a_file'} (not a directory)" in capsys.readouterr().err
+    assert not (tmp_path / "a_dir").exists() or not any((tmp_path / "a_dir").iterdir())
