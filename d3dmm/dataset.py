@@ -29,7 +29,7 @@ def read_manifest(data_dir):
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file (is {data_dir} a d3dmm data set?)") from None
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
         raise ValueError(f"{path}: not a readable manifest ({exc})") from exc
     if not isinstance(manifest, dict) or not isinstance(manifest.get("samples"), list):
         raise ValueError(f"{path}: expected an object with a 'samples' list")
@@ -132,7 +132,7 @@ class Dataset:
             raise ValueError(f"{path}: no such file (is {self.targets} the output of d3dmm register?)")
         try:
             settings = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
             raise ValueError(f"{path}: not a readable settings file ({exc})") from None
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: expected a JSON object")
@@ -163,7 +163,7 @@ def guard_settings(path, settings, what, compare=None):
     if path.is_file():
         try:
             old = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
             raise ValueError(f"{path}: not a readable settings file ({exc})") from None
         keys = expected.keys() if compare is None else compare
         if not isinstance(old, dict) or any(old.get(k) != expected.get(k) for k in keys):

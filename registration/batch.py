@@ -22,6 +22,7 @@ from d3dmm.config import RegistrationConfig
 from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, target_path
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
+from d3dmm.orphans import exit_with_parent
 from d3dmm.sample import load_sample
 from d3dmm.targets import Target, load_target, save_target
 
@@ -30,6 +31,8 @@ from .register import register
 def register_one(model_path, sample_path, out_path, config_dict, single_thread=False):
     """Register one sample file and write its target; returns a result record (never raises)."""
     start = time.perf_counter()
+    if single_thread:  # in a pool's worker process
+        exit_with_parent()
     try:
         with threadpool_limits(limits=1) if single_thread else nullcontext():
             model = cached_model(model_path)

@@ -158,3 +158,43 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, c
     assert main([command, *args, "--out", str(blocked)]) == 2
     assert f"--out {blocked}: cannot write in {tmp_path / 'a_file'} (not a directory)" in capsys.readouterr().err
     assert not (tmp_path / "a_dir").exists() or not any((tmp_path / "a_dir").iterdir())
+
+
+def test_workers_end_with_their_parent(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import os, time\n"
+        "from joblib import Parallel, delayed\n"
+        "def task(i):\n"
+        "    from d3dmm.orphans import exit_with_parent\n"
+        "    exit_with_parent()\n"
+        "    print(os.getpid(), flush=True)\n"
+        "    time.sleep(120)\n"
+        "Parallel(n_jobs=2)(delayed(task)(i) for i in range(2))\n")
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    workers = {int(parent.stdout.readline()), int(parent.stdout.readline())}
+    assert parent.pid not in workers
+
+    def alive(pid):
+        try:
+            with open(f"/proc/{pid}/status") as fh:
+                return "\tZ" not in next(line for line in fh if line.startswith("State:"))
+        except (FileNotFoundError, StopIteration):
+            return False
+
+    assert all(alive(p) for p in workers)
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [p for p in workers if alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their parent"

@@ -21,6 +21,7 @@ from threadpoolctl import threadpool_limits
 from d3dmm.config import DataConfig
 from d3dmm.fileio import write_json
 from d3dmm.model_io import cached_model, save_model_npz
+from d3dmm.orphans import exit_with_parent
 from d3dmm.pose import WeakPerspectivePose
 from d3dmm.render import MeshRenderer, set_raycast_threads
 from d3dmm.sample import Sample, load_sample, save_sample
@@ -130,7 +131,8 @@ def _complete_meta(path):
 def _generate(out, model_path, data_dict, indices, previews, single_thread):
     data = DataConfig(**data_dict)
     model = cached_model(model_path)
-    if single_thread:
+    if single_thread:  # in a pool's worker process
+        exit_with_parent()
         set_raycast_threads(1)
     # One BLAS thread everywhere: a matrix product's bits must not depend on -j.
     with threadpool_limits(limits=1):
