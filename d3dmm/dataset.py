@@ -137,8 +137,11 @@ class Dataset:
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: expected a JSON object")
         if not self.made_from(settings):
-            raise ValueError(f"{self.targets}: targets registered from the data set {settings.get('data')}, not from "
-                             f"{self.path} (d3dmm register --data {self.path} makes its own)")
+            where = settings.get("data")
+            what = (f"from the data set that was at {self.path} before its samples changed"
+                    if where == str(self.path.resolve()) else f"from the data set {where}, not from {self.path}")
+            raise ValueError(f"{self.targets}: targets registered {what} (d3dmm register --data {self.path} makes "
+                             f"its own)")
         if model_fingerprint is not None and settings.get("model") != model_fingerprint:
             raise ValueError(f"{self.targets}: targets registered with another model (fingerprint "
                              f"{settings.get('model')}) than the one given ({model_fingerprint})")

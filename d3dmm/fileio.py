@@ -119,6 +119,9 @@ class NpzReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise ValueError(f"{self.path}: no such file")
+        # np.load takes anything that is not a zip for a pickle, and says so: say what it is.
+        if not zipfile.is_zipfile(self.path):
+            raise ValueError(f"{self.path}: not a readable .npz file (not a zip archive)")
         try:
             with np.load(self.path, allow_pickle=False) as data:
                 names = data.files if fields is None else [f for f in data.files if f in set(fields)]

@@ -198,3 +198,24 @@ def test_workers_end_with_their_parent(tmp_path):
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left, f"workers {left} outlived their parent"
+
+
+def test_a_file_that_is_no_zip_is_not_called_a_pickle(tmp_path):
+    from d3dmm.fitter import Fitter
+
+    (tmp_path / "f.npz").write_text("hello")
+    with pytest.raises(ValueError) as info:
+        Fitter.load(tmp_path / "f.npz")
+    assert str(info.value) == f"{tmp_path / 'f.npz'}: not a readable .npz file (not a zip archive)"
+
+
+def test_targets_of_a_data_set_remade_in_place_are_refused(registered, tmp_path, capsys):
+    root, config = registered
+    shutil.copytree(root / "a", tmp_path / "a")
+    assert main(["register", "--config", str(config), "--data", str(tmp_path / "a"), "--out", str(tmp_path / "reg")]) == 0
+    shutil.rmtree(tmp_path / "a")
+    shutil.copytree(root / "b", tmp_path / "a")  # another seed's samples, the same path
+    capsys.readouterr()
+    assert _train(tmp_path, config, "a", "reg") == 2
+    assert (f"{tmp_path / 'reg'}: targets registered from the data set that was at {tmp_path / 'a'} before its "
+            f"samples changed") in capsys.readouterr().err
