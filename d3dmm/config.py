@@ -45,6 +45,7 @@ class ModelConfig:
     def validate(self, where):
         _positive(where, "identities", self.identities, minimum=3)
         _positive(where, "spacing_mm", self.spacing_mm)
+        _within(where, "spacing_mm", self.spacing_mm, 0.5, 20.0)  # 0.5 mm: about 90k vertices
         if self.components < 0:
             raise ValueError(f"{where} components: expected 0 (all) or a positive count, got {self.components}")
 
@@ -81,6 +82,13 @@ class DataConfig:
         for key in ("scale_jitter", "yaw_deg", "pitch_deg", "roll_deg", "depth_noise_mm", "detail_mm"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
+        _within(where, "height", self.height, 64, 8192)
+        _within(where, "width", self.width, 64, 8192)
+        _within(where, "pixels_per_mm", self.pixels_per_mm, 0.05, 20.0)
+        _within(where, "scale_jitter", self.scale_jitter, 0.0, 0.5)
+        _within(where, "yaw_deg", self.yaw_deg, 0.0, 90.0)
+        _within(where, "pitch_deg", self.pitch_deg, 0.0, 90.0)
+        _within(where, "roll_deg", self.roll_deg, 0.0, 180.0)
         if self.defects not in DEFECT_LEVELS:
             raise ValueError(f"{where} defects: expected one of {DEFECT_LEVELS}, got {self.defects!r}")
 
@@ -126,6 +134,8 @@ class RegistrationConfig:
                 raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
         if any(a <= 0 for a in self.stiffness):
             raise ValueError(f"{where} stiffness: expected positive values, got {self.stiffness}")
+        _within(where, "max_normal_angle_deg", self.max_normal_angle_deg, 0.0, 180.0)
+        _within(where, "cg_tolerance", self.cg_tolerance, 0.0, 1.0)
 
 
 @dataclass
@@ -209,6 +219,12 @@ class Config:
 
     def to_dict(self):
         return dataclasses.asdict(self)
+
+
+def _within(where, key, value, low, high):
+    """Refuse a number outside [low, high] (the documented range of the key)."""
+    if not low <= value <= high:
+        raise ValueError(f"{where} {key}: expected a value in [{low:g}, {high:g}], got {value:g}")
 
 
 def _positive(where, key, value, minimum=None):

@@ -352,6 +352,11 @@ def test_bad_landmark_mapping(tmp_path, body, message):
         ("[cascade]\nstagez = 5\n", r"\[cascade\] unknown key 'stagez'"),
         ("[cascade]\nlambdas = [1, \"a\"]\n", "lambdas: expected a list of numbers"),
         ("[data\n", "not valid TOML"),
+        ("[data]\nheight = 1000000000\n", r"\[data\] height: expected a value in \[64, 8192\], got 1e\+09"),
+        ("[data]\nyaw_deg = 400.0\n", r"\[data\] yaw_deg: expected a value in \[0, 90\], got 400"),
+        ("[data]\npixels_per_mm = 1000.0\n", r"\[data\] pixels_per_mm: expected a value in \[0.05, 20\], got 1000"),
+        ("[model]\nspacing_mm = 0.01\n", r"\[model\] spacing_mm: expected a value in \[0.5, 20\], got 0.01"),
+        ("[registration]\nmax_normal_angle_deg = 720.0\n", r"max_normal_angle_deg: expected a value in \[0, 180\]"),
     ],
 )
 def test_bad_config(tmp_path, body, message):
