@@ -116,5 +116,9 @@ def test_learning_curve_trains_on_the_first_n_identities_and_resumes(tmp_path):
     assert again == points
     with pytest.raises(ValueError, match="other settings"):
         learning_curve(config, out, [3, 8], test_identities=4, progress=False)
-    with pytest.raises(ValueError, match="at least 2, got \\[1, 5\\]"):
+    with pytest.raises(ValueError, match="at least 2 \\(\\[cascade\\] min_identities, min_samples\\), got \\[1, 5\\]"):
         check_sizes([5, 1])
+    config.cascade.min_identities = 5
+    with pytest.raises(ValueError, match="at least 5 .*, got \\[3, 6\\]"):
+        learning_curve(config, tmp_path / "lc2", [3, 6], test_identities=4, progress=False)
+    assert not (tmp_path / "lc2").exists()

@@ -27,11 +27,13 @@ from .methods.registry import REGIONS, label, ordered, resolve
 TEST_FOLD, TRAIN_FOLD, UNUSED = 0, 1, -1
 
 
-def check_sizes(sizes):
-    """Sizes as a sorted list of distinct ints >= 2, or a ``ValueError`` naming them."""
+def check_sizes(sizes, minimum=2):
+    """Sizes as a sorted list of distinct ints >= ``minimum``, or a ``ValueError`` naming them
+    (one sample per identity: training needs ``[cascade] min_identities`` and ``min_samples``)."""
     sizes = sorted({int(s) for s in sizes})
-    if not sizes or sizes[0] < 2:
-        raise ValueError(f"learning curve sizes: expected training identity counts of at least 2, got {sizes}")
+    if not sizes or sizes[0] < minimum:
+        raise ValueError(f"learning curve sizes: expected training identity counts of at least {minimum} "
+                         f"([cascade] min_identities, min_samples), got {sizes}")
     return sizes
 
 
@@ -59,7 +61,7 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
 
     from .synth import synthesize
 
-    sizes = check_sizes(sizes)
+    sizes = check_sizes(sizes, max(2, config.cascade.min_identities, config.cascade.min_samples))
     classes, _ = resolve(config.evaluation.methods)  # before any work
     if test_identities < 1:
         raise ValueError(f"learning curve test_identities: expected at least 1, got {test_identities}")
