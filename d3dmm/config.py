@@ -51,6 +51,7 @@ class ModelConfig:
 
 
 DEFECT_LEVELS = ("none", "typical", "hard")
+LANDMARK_CONVENTIONS = ("vertices", "annotated")
 
 
 @dataclass
@@ -70,6 +71,10 @@ class DataConfig:
     depth_noise_mm: float = 0.3
     defects: str = "typical"  # "none", "typical" (5-30% of face pixels invalid) or "hard" (30-40%)
     detail_mm: float = 0.45  # RMS of the fine detail the model cannot express
+    # "vertices": each landmark is its model vertex projected; "annotated": as people annotate,
+    # the jaw points on the face's visible outline, plus the annotator's jitter.
+    landmarks: str = "vertices"
+    annotator_jitter: float = 0.015  # "annotated": per-point random error, in outer-eye-corner distances
     previews: bool = False
     compress: bool = False  # zip-compress sample files (smaller, slower)
 
@@ -89,6 +94,9 @@ class DataConfig:
         _within(where, "yaw_deg", self.yaw_deg, 0.0, 90.0)
         _within(where, "pitch_deg", self.pitch_deg, 0.0, 90.0)
         _within(where, "roll_deg", self.roll_deg, 0.0, 180.0)
+        if self.landmarks not in LANDMARK_CONVENTIONS:
+            raise ValueError(f"{where} landmarks: expected one of {', '.join(LANDMARK_CONVENTIONS)}, got {self.landmarks!r}")
+        _within(where, "annotator_jitter", self.annotator_jitter, 0.0, 0.5)
         if self.defects not in DEFECT_LEVELS:
             raise ValueError(f"{where} defects: expected one of {DEFECT_LEVELS}, got {self.defects!r}")
 

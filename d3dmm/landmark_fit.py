@@ -33,7 +33,7 @@ def mean_shape_fit(model, landmarks):
     return np.zeros(model.n_components), fit_pose(model.landmarks()[use], landmarks[use])
 
 
-def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations=10, pose=None):
+def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations=10, pose=None, contour=None):
     """Shape and pose from 2D landmarks.
 
     The pose starts from the mean shape. Shape (linear in the landmarks for a fixed pose,
@@ -51,6 +51,10 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     iterations : int
     pose : WeakPerspectivePose, optional
         The mean shape's pose from these landmarks (:func:`mean_shape_fit`), when known.
+    contour : dict of int -> (c,) int, optional
+        Outline candidates (:func:`d3dmm.contour.contour_candidates`): each iteration, the jaw
+        landmarks' vertices are chosen again on the current shape's outline at the current
+        pose (the contour-aware fit); else every landmark keeps its model vertex.
 
     Returns
     -------
@@ -72,7 +76,24 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     log_s, rot, t = pose.log_scale, pose.rotation, np.array([pose.tx, pose.ty])
     alpha = np.zeros(k)
     n = len(use)
+    if contour is not None:
+        from .contour import outline_vertices
+
+        contour = {i: c for i, c in contour.items() if i in set(use.tolist())}
+        rows_of = {i: int(np.flatnonzero(use == i)[0]) for i in contour}
+        every = np.unique(np.concatenate(list(contour.values()))) if contour else np.zeros(0, int)
+        local = model.submodel(every, k)
+        where = {v: j for j, v in enumerate(every.tolist())}
+        sides = {i: model.mean[model.landmark_ids[i], 0] for i in contour}
+        mean, basis = mean.copy(), basis.copy()
     for _ in range(iterations):
+        if contour:
+            # The jaw's vertices follow the outline of the current shape at the current pose.
+            shape = np.full((model.n_vertices, 3), np.nan)
+            shape[every] = local.mean + (local.basis @ alpha).reshape(-1, 3)
+            for i, v in outline_vertices(contour, shape, rot, sides).items():
+                mean[rows_of[i]] = local.mean[where[v]]
+                basis[rows_of[i]] = local.basis.reshape(-1, 3, k)[where[v]]
         s = np.exp(log_s)
         x = (mean + basis @ alpha) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)

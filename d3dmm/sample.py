@@ -8,6 +8,8 @@ Fields (README.md documents them too):
 - ``depth`` (H, W) float32, millimetres, = ``points[..., 2]``
 - ``landmarks`` (68, 2) float32, pixel x, y; NaN where the model defines none
 - ``landmarks_visible`` (68,) bool
+- ``landmarks_vertices`` (68, 2) float32, optional: the model's landmark vertices projected
+  (synthetic samples; ``landmarks`` follow ``[data] landmarks``, which may differ)
 - ``identity`` str
 - ``pixels_per_mm`` float
 - synthetic samples also: ``depth_complete`` (H, W) float32 (before defects, NaN off
@@ -44,6 +46,7 @@ class Sample:
     pose: np.ndarray | None = None
     alpha: np.ndarray | None = None
     vertices: np.ndarray | None = None
+    landmarks_vertices: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
 
     @property
@@ -80,6 +83,11 @@ class Sample:
         lm = np.asarray(self.landmarks)
         if lm.shape != (N_LANDMARKS, 2) or lm.dtype.kind != "f" or np.isinf(lm).any():
             raise ValueError(f"{where}: field 'landmarks' must be float (68, 2) with NaN for undefined, got {lm.dtype} {lm.shape}")
+        if self.landmarks_vertices is not None:
+            lv = np.asarray(self.landmarks_vertices)
+            if lv.shape != (N_LANDMARKS, 2) or lv.dtype.kind != "f" or np.isinf(lv).any():
+                raise ValueError(f"{where}: field 'landmarks_vertices' must be float (68, 2) with NaN for undefined, "
+                                 f"got {lv.dtype} {lv.shape}")
         vis = np.asarray(self.landmarks_visible)
         if vis.shape != (N_LANDMARKS,) or vis.dtype != bool:
             raise ValueError(f"{where}: field 'landmarks_visible' must be (68,) bool, got {vis.dtype} {vis.shape}")
@@ -113,10 +121,11 @@ def save_sample(sample, path, compress=False):
         "pixels_per_mm": np.array(float(sample.pixels_per_mm)),
         "meta": np.array(json.dumps(sample.meta, sort_keys=True)),
     }
-    for name in ("depth_complete", "pose", "alpha", "vertices"):
+    for name in ("depth_complete", "pose", "alpha", "vertices", "landmarks_vertices"):
         value = getattr(sample, name)
         if value is not None:
-            arrays[name] = np.asarray(value, dtype=np.float32 if name == "depth_complete" else np.float64)
+            single = name in ("depth_complete", "landmarks_vertices")
+            arrays[name] = np.asarray(value, dtype=np.float32 if single else np.float64)
     save_npz(path, arrays, compress=compress)
 
 
@@ -177,6 +186,7 @@ def load_sample(path):
         pose=r.get("pose", kind="f", shape=(7,), finite=True, optional=True),
         alpha=r.get("alpha", kind="f", shape=(None,), finite=True, optional=True),
         vertices=r.get("vertices", kind="f", shape=(None, 3), finite=True, optional=True),
+        landmarks_vertices=r.get("landmarks_vertices", kind="f", shape=(N_LANDMARKS, 2), optional=True),
         meta=r.json("meta", optional=True) or {},
     )
     sample.validate(str(path))

@@ -63,13 +63,13 @@ def test_unknown_and_unavailable_methods_are_clear_errors(tmp_path, monkeypatch,
     path.write_text('[evaluation]\nmethods = ["nope"]\n')
     assert main(["crossval", "--config", str(path), "--out", str(tmp_path / "cv")]) == 2
     err = capsys.readouterr().err
-    assert "[evaluation] methods: unknown method 'nope' (known: ours, landmark, eos, mean_shape, targets)" in err
+    assert "[evaluation] methods: unknown method 'nope' (known: ours, landmark, landmark_contour, eos, mean_shape, targets)" in err
     assert not (tmp_path / "cv").exists()  # refused before any work
     monkeypatch.setattr(registry.EosMethod, "unavailable", classmethod(lambda cls: "eos-py is not installed: pip x"))
     with pytest.raises(ValueError, match="method 'eos' cannot run here: eos-py is not installed: pip x"):
         registry.resolve(["ours", "eos"])
     classes, skipped = registry.resolve([])
-    assert [c.name for c in classes] == ["ours", "landmark", "mean_shape", "targets"]
+    assert [c.name for c in classes] == ["ours", "landmark", "landmark_contour", "mean_shape", "targets"]
     assert skipped == {"eos": "eos-py is not installed: pip x"}
     with pytest.raises(ValueError, match="'targets' cannot run here: no registration targets"):
         registry.resolve(["targets"], have_targets=False)

@@ -86,9 +86,12 @@ def make_sample(model, identities, data, index):
     points[valid_px, 2] = add_depth_noise(rendering.hit_depth[keep], rng, data.depth_noise_mm)
     points = points.reshape(h, w, 3)
     visible_vertices = renderer.visible()
-    landmarks = np.full((68, 2), np.nan)
+    landmarks_vertices = np.full((68, 2), np.nan)
     defined = model.defined_landmarks
-    landmarks[defined] = pose.project(face.vertices[model.landmark_ids[defined]])
+    landmarks_vertices[defined] = pose.project(face.vertices[model.landmark_ids[defined]])
+    landmarks = landmarks_vertices
+    if data.landmarks == "annotated":
+        landmarks = annotated_landmarks(model, face.vertices, pose, landmarks_vertices, data.annotator_jitter, rng)
     visible = np.zeros(68, dtype=bool)
     visible[defined] = visible_vertices[model.landmark_ids[defined]]
     invalid_fraction = float(1.0 - keep.mean())
@@ -103,6 +106,7 @@ def make_sample(model, identities, data, index):
         pose=pose.full_vector,
         alpha=face.alpha,
         vertices=camera_vertices,
+        landmarks_vertices=landmarks_vertices.astype(np.float32),
         meta={
             "index": index,
             "identity_index": identity_index,
@@ -116,6 +120,42 @@ def make_sample(model, identities, data, index):
 
 def _sample_path(out, index):
     return Path(out) / "samples" / f"{index:06d}.npz"
+
+
+def annotated_landmarks(model, vertices, pose, landmarks_vertices, jitter, rng):
+    """Landmarks as a person annotates them: the jaw points (but the chin) on the face's
+    visible outline at this pose (:mod:`d3dmm.contour`), then every point moved by the
+    annotator's random error, ``jitter`` outer-eye-corner distances (standard deviation,
+    per axis).
+
+    Returns
+    -------
+    (68, 2) float, px; NaN where the model defines no landmark
+    """
+    from d3dmm.contour import outline_vertices
+
+    out = landmarks_vertices.copy()
+    rotation = pose.rotation
+    sides = {i: model.mean[model.landmark_ids[i], 0] for i in range(68) if model.landmark_ids[i] >= 0}
+    candidates = _candidates(model)
+    for i, v in outline_vertices(candidates, vertices, rotation, sides).items():
+        out[i] = pose.project(vertices[[v]])[0]
+    eyes = out[[36, 45]]
+    scale = float(np.linalg.norm(eyes[0] - eyes[1])) if np.isfinite(eyes).all() else pose.scale * 90.0
+    return out + rng.normal(0.0, jitter * scale, out.shape)
+
+
+_CANDIDATES = {}
+
+
+def _candidates(model):
+    """The model's outline candidates, computed once per model and process."""
+    key = id(model)
+    if key not in _CANDIDATES:
+        from d3dmm.contour import contour_candidates
+
+        _CANDIDATES[key] = (model, contour_candidates(model))
+    return _CANDIDATES[key][1]
 
 
 def _complete_meta(path):

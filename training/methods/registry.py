@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from .eos import EosMethod
 from .landmark import LandmarkMethod
+from .landmark_contour import LandmarkContourMethod
 from .mean_shape import MeanShapeMethod
 from .ours import CascadeMethod
 from .targets import TargetsMethod
@@ -19,7 +20,8 @@ REGIONS = ("face", "facial_component")
 # What the ratios in the report are relative to.
 REFERENCE = "landmark"
 
-REGISTRY = {cls.name: cls for cls in (CascadeMethod, LandmarkMethod, EosMethod, MeanShapeMethod, TargetsMethod)}
+REGISTRY = {cls.name: cls for cls in (CascadeMethod, LandmarkMethod, LandmarkContourMethod, EosMethod, MeanShapeMethod,
+                                      TargetsMethod)}
 
 
 def label(name):
