@@ -78,3 +78,34 @@ def test_the_landmark_convention_is_checked():
 
     with pytest.raises(ValueError, match=r"\[data\] landmarks: expected one of vertices, annotated, got 'drawn'"):
         DataConfig(landmarks="drawn").validate("[data]")
+
+
+def test_eos_edge_topology_matches_trimesh(small_model):
+    import trimesh
+
+    from training.eos_baseline import edge_topology
+
+    faces, vertices = edge_topology(small_model.triangles)
+    mesh = trimesh.Trimesh(small_model.mean, small_model.triangles, process=False)
+    assert len(vertices) == len(mesh.edges_unique)
+    border = [v for f, v in zip(faces, vertices) if f[1] == 0]
+    groups = trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)
+    assert sorted(map(tuple, border)) == sorted(map(tuple, (mesh.edges_sorted[groups] + 1).tolist()))
+    # Each interior edge's two faces hold both its vertices (1-based).
+    for (f0, f1), (a, b) in list(zip(faces, vertices))[:500]:
+        for f in (f0, f1):
+            if f:
+                assert {a - 1, b - 1} <= set(small_model.triangles[f - 1].tolist())
+
+
+def test_eos_fits_with_its_contour_on_annotated_landmarks(conventions, small_model):
+    pytest.importorskip("eos")
+    from training.eos_baseline import EosFitter
+
+    fitter = EosFitter(small_model, 10, contour=True)
+    assert fitter.contour is not None
+    s = conventions["annotated", 0.0][0]
+    alpha, pose = fitter.fit(s.landmarks, s.image.shape[:2])
+    truth = small_model.instance(s.alpha)
+    assert np.sqrt(np.mean(np.sum((small_model.instance(alpha) - truth) ** 2, axis=1))) < 15.0
+    assert abs(pose.euler[0] - WeakPerspectivePose.from_vector(s.pose).euler[0]) < 15.0

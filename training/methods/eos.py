@@ -9,8 +9,9 @@ INSTALL = "pip install 'd3dmm[evaluation]' (eos-py)"
 
 class EosMethod(RegularisedMethod):
     """eos's ``fit_shape_and_pose`` (:class:`training.eos_baseline.EosFitter`), as many
-    components as the cascade regresses; ``lambda_`` is eos's ``lambda_identity``, chosen
-    from ``[evaluation] eos_lambdas``."""
+    components as the cascade regresses, with its contour fitting when the data's landmarks
+    are ``annotated``; ``lambda_`` is eos's ``lambda_identity``, chosen from
+    ``[evaluation] eos_lambdas``."""
 
     name = "eos"
     label = "eos-py"
@@ -26,7 +27,10 @@ class EosMethod(RegularisedMethod):
         from ..eos_baseline import EosFitter
 
         super().__init__(model, config)
-        self.eos = EosFitter(model, min(config.cascade.shape_components, model.n_components))
+        # With annotated landmarks, eos's contour fitting re-chooses the jaw's vertices on the
+        # model's outline (from its own topology); with vertex landmarks there is nothing to choose.
+        self.eos = EosFitter(model, min(config.cascade.shape_components, model.n_components),
+                             contour=config.data.landmarks == "annotated")
 
     def fit_with(self, landmarks, image_shape, value):
         return self.eos.fit(landmarks, image_shape, lambda_identity=value)
