@@ -6,8 +6,9 @@ chin, :func:`contour_candidates` lists the model's vertices on that side of the 
 landmark's height (on the mean shape: a horizontal strip from the middle of the cheek out
 to the mesh's edge), and :func:`outline_vertices` picks, for a shape under a rotation, the
 candidate farthest out in the image along the face's own horizontal axis: the occluding
-contour where the cheek turns away, or the edge of the mesh where the face ends. eos
-(``ModelContour``) chooses contour vertices the same way.
+contour where the cheek turns away, or the edge of the mesh where the face ends. eos's
+contour fitting chooses among such candidates too (its ``ModelContour``), by the projection
+nearest each image point.
 """
 
 from __future__ import annotations

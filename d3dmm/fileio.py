@@ -45,7 +45,8 @@ def atomic_path(path, suffix=None):
 
 def check_writable(path, kind, option="--out"):
     """Check before long work that ``path`` can be written: a file (``kind="file"``) or a
-    directory (``kind="dir"``, made if missing), with a clear ``ValueError`` otherwise.
+    directory (``kind="dir"``; a missing one is not made: its nearest existing folder must
+    take a new file), with a clear ``ValueError`` otherwise.
 
     Parameters
     ----------
