@@ -120,10 +120,10 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     return full, WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]), 0.0)
 
 
-START_KINDS = ("landmark_fit", "mean_shape")
+START_KINDS = ("landmark_fit", "landmark_contour_fit", "mean_shape")
 
 
-def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
+def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, contour=None):
     """The cascade's starting estimate from 2D landmarks.
 
     Parameters
@@ -132,12 +132,16 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
     landmarks : (68, 2) float, px; NaN where unknown
     n_shape : int
         Shape coefficients the cascade regresses.
-    kind : {"landmark_fit", "mean_shape"}
+    kind : {"landmark_fit", "landmark_contour_fit", "mean_shape"}
         ``landmark_fit``: :func:`landmark_linear_fit` of the first ``n_shape`` components;
-        ``mean_shape``: the mean shape with the landmark pose (fitter files that do not record their start).
+        ``landmark_contour_fit``: the same with the jaw on the model's outline (for landmarks
+        annotated as people do, whose jaw points follow the outline); ``mean_shape``: the
+        mean shape with the landmark pose (fitter files that do not record their start).
     sigma_mm : float, mm
         The landmarks' noise on the face (``landmark_fit``): the prior's weight is
         ``(sigma_mm * s)^2`` px^2, with ``s`` the mean shape's pose scale in px per mm.
+    contour : dict, optional
+        The model's outline candidates (:func:`d3dmm.contour.contour_candidates`), when known.
 
     Returns
     -------
@@ -146,9 +150,14 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
     """
     alpha, pose = mean_shape_fit(model, landmarks)
     k = min(n_shape, model.n_components)
-    if kind == "landmark_fit":
+    if kind in ("landmark_fit", "landmark_contour_fit"):
+        if kind == "landmark_contour_fit" and contour is None:
+            from .contour import contour_candidates
+
+            contour = contour_candidates(model)
         alpha, pose = landmark_linear_fit(model, landmarks, lam=(sigma_mm * np.exp(pose.log_scale)) ** 2,
-                                          n_components=k, pose=pose)
+                                          n_components=k, pose=pose,
+                                          contour=contour if kind == "landmark_contour_fit" else None)
     elif kind != "mean_shape":
         raise ValueError(f"cascade start: expected one of {', '.join(START_KINDS)}, got {kind!r}")
     out = np.zeros(n_shape)

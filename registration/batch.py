@@ -19,6 +19,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
+from d3dmm.contour import CONTOUR
 from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, target_path
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
@@ -28,8 +29,13 @@ from d3dmm.targets import Target, load_target, save_target
 
 from .register import register
 
-def register_one(model_path, sample_path, out_path, config_dict, single_thread=False):
-    """Register one sample file and write its target; returns a result record (never raises)."""
+def register_one(model_path, sample_path, out_path, config_dict, single_thread=False, outline_jaw=False):
+    """Register one sample file and write its target; returns a result record (never raises).
+
+    ``outline_jaw``: the sample's jaw points (but the chin) lie on the face's outline, as
+    people annotate them, and are left out: lifted to 3D at the outline they land on the
+    scan's edge or behind it, and no vertex belongs there.
+    """
     start = time.perf_counter()
     if single_thread:  # in a pool's worker process
         exit_with_parent()
@@ -37,7 +43,10 @@ def register_one(model_path, sample_path, out_path, config_dict, single_thread=F
         with threadpool_limits(limits=1) if single_thread else nullcontext():
             model = cached_model(model_path)
             sample = load_sample(sample_path)
-            result = register(model, sample.points, sample.landmarks, sample.pixels_per_mm,
+            landmarks = np.array(sample.landmarks, dtype=float)
+            if outline_jaw:
+                landmarks[list(CONTOUR)] = np.nan
+            result = register(model, sample.points, landmarks, sample.pixels_per_mm,
                               RegistrationConfig(**config_dict))
         meta = {
             "sample": str(sample_path), "identity": sample.identity,
@@ -157,7 +166,9 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     start = time.perf_counter()
     records = []
     single = n_jobs != 1 or scheduler is not None
-    calls = (delayed(register_one)(str(model_path), str(s), str(target_path(out_dir, s)), config_dict, single)
+    outline_jaw = isinstance(data.manifest.get("data"), dict) and data.manifest["data"].get("landmarks") == "annotated"
+    calls = (delayed(register_one)(str(model_path), str(s), str(target_path(out_dir, s)), config_dict, single,
+                                   outline_jaw)
              for s in todo)
     context = nullcontext()
     client = None

@@ -109,3 +109,27 @@ def test_eos_fits_with_its_contour_on_annotated_landmarks(conventions, small_mod
     truth = small_model.instance(s.alpha)
     assert np.sqrt(np.mean(np.sum((small_model.instance(alpha) - truth) ** 2, axis=1))) < 15.0
     assert abs(pose.euler[0] - WeakPerspectivePose.from_vector(s.pose).euler[0]) < 15.0
+
+
+def test_registration_leaves_out_the_outline_jaw_of_annotated_landmarks(default_model, tmp_path):
+    small_model = default_model  # the built-in mesh reaches past the jaw, as the demo's
+    from d3dmm.targets import load_target
+    from registration.batch import register_one
+
+    c = Config()
+    c.data.identities, c.data.samples_per_identity, c.data.seed = 3, 1, 5  # the default image size
+    # With the annotator's jitter, some outline points fall just inside the face and are lifted
+    # to the depth at its edge.
+    c.data.landmarks = "annotated"
+    synthesize(c, tmp_path / "ds", model=small_model, progress=False)
+    config = {}  # the default registration, whose landmark fits start it
+    errors = {}
+    for skip in (False, True):
+        for sample in sorted((tmp_path / "ds" / "samples").glob("*.npz")):
+            out = tmp_path / f"t{skip}" / sample.name
+            out.parent.mkdir(exist_ok=True)
+            assert register_one(str(tmp_path / "ds" / "model.npz"), str(sample), str(out), config, outline_jaw=skip)["ok"]
+            truth = small_model.instance(load_sample(sample).alpha)
+            fitted = small_model.instance(load_target(out).alpha)
+            errors.setdefault(skip, []).append(np.sqrt(np.mean(np.sum((fitted - truth) ** 2, axis=1))))
+    assert np.mean(errors[True]) < 0.7 * np.mean(errors[False])

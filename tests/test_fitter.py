@@ -398,12 +398,12 @@ def test_cascade_starts_from_the_landmark_fit_it_was_trained_with(trained, tmp_p
     assert old.start["kind"] == "mean_shape"
     np.testing.assert_array_equal(old.fit(s.image, landmarks=s.landmarks).history_alpha[0], 0.0)
     fitter.meta["start"] = {"kind": "landmark_fit", "sigma_mm": 2.0}
-    with pytest.raises(ValueError, match="cascade start: expected one of landmark_fit, mean_shape, got 'middle'"):
+    with pytest.raises(ValueError, match="cascade start: expected one of landmark_fit, landmark_contour_fit, mean_shape, got 'middle'"):
         cascade_start(fitter.model, s.landmarks, k, "middle")
 
 
 def test_the_start_is_checked_in_the_config():
-    with pytest.raises(ValueError, match=r"\[cascade\] start: expected one of landmark_fit, mean_shape, got 'box'"):
+    with pytest.raises(ValueError, match=r"\[cascade\] start: expected one of landmark_fit, landmark_contour_fit, mean_shape, got 'box'"):
         CascadeConfig(start="box").validate("[cascade]")
     with pytest.raises(ValueError, match=r"\[cascade\] start_sigma_mm: expected a value > 0, got nan"):
         CascadeConfig(start_sigma_mm=float("nan")).validate("[cascade]")
