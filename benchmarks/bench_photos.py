@@ -121,7 +121,7 @@ def main():
     try:
         from training.eos_baseline import EosFitter
 
-        eos = EosFitter(fitter.model, fitter.cascade.n_shape)
+        eos = EosFitter(fitter.model, fitter.cascade.n_shape, contour=True)  # dlib's jaw is on the outline
     except ImportError:
         pass
     from d3dmm.landmark_fit import landmark_linear_fit

@@ -28,9 +28,12 @@ class EosFitter:
     model : MorphableModel
     n_components : int, optional
         Shape components fitted (default all).
+    contour : bool
+        Use eos's contour fitting (for landmarks whose jaw points lie on the face's outline,
+        as people annotate them): about 20 times slower a fit.
     """
 
-    def __init__(self, model, n_components=None, contour=True):
+    def __init__(self, model, n_components=None, contour=False):
         import eos
 
         self.eos = eos
