@@ -97,11 +97,14 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         s = np.exp(log_s)
         x = (mean + basis @ alpha) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
+        # The Jacobian, filled in place (this runs at every fit's start: no temporaries).
         j = np.zeros((n, 2, k + 6))
-        j[:, :, :k] = s * np.einsum("ij,ljk->lik", rot[:2], basis)
-        j[:, 0, k], j[:, 1, k] = s * x[:, 0], s * x[:, 1]
-        j[:, 0, k + 1 : k + 4] = s * np.stack([np.zeros(n), x[:, 2], -x[:, 1]], axis=1)
-        j[:, 1, k + 1 : k + 4] = s * np.stack([-x[:, 2], np.zeros(n), x[:, 0]], axis=1)
+        np.matmul(rot[:2], basis, out=j[:, :, :k])  # (2, 3) @ (L, 3, k)
+        j[:, :, :k] *= s
+        sx = s * x
+        j[:, 0, k], j[:, 1, k] = sx[:, 0], sx[:, 1]
+        j[:, 0, k + 2], j[:, 0, k + 3] = sx[:, 2], -sx[:, 1]
+        j[:, 1, k + 1], j[:, 1, k + 3] = -sx[:, 2], sx[:, 0]
         j[:, 0, k + 4], j[:, 1, k + 5] = 1.0, 1.0
         j = j.reshape(-1, k + 6)
         h = j.T @ j
