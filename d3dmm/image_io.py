@@ -30,7 +30,7 @@ def check_image_file(path, max_pixels=MAX_PIXELS):
     ValueError
         Naming the file (see :func:`read_image`).
     """
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image
 
     path = Path(path)
     previous = Image.MAX_IMAGE_PIXELS
@@ -40,8 +40,8 @@ def check_image_file(path, max_pixels=MAX_PIXELS):
             w, h = im.size
     except FileNotFoundError:
         raise ValueError(f"{path}: not a readable image (no such file)") from None
-    except (UnidentifiedImageError, OSError) as exc:
-        raise ValueError(f"{path}: not a readable image ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - Pillow's decoders raise many kinds on corrupt bytes
+        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
     finally:
         Image.MAX_IMAGE_PIXELS = previous
     if w * h > max_pixels:
@@ -67,7 +67,7 @@ def read_image(path, max_pixels=MAX_PIXELS):
     ValueError
         Naming the file: not an image, truncated or corrupt, too large, too small.
     """
-    from PIL import Image, ImageOps, UnidentifiedImageError
+    from PIL import Image, ImageOps
 
     path = Path(path)
     check_image_file(path, max_pixels)
@@ -78,10 +78,12 @@ def read_image(path, max_pixels=MAX_PIXELS):
             im.load()
             im = ImageOps.exif_transpose(im)
             array = _to_uint8(im)
-    except (UnidentifiedImageError, Image.DecompressionBombError) as exc:
+    except ValueError as exc:
+        if str(path) in str(exc):
+            raise
         raise ValueError(f"{path}: not a readable image ({exc})") from None
-    except OSError as exc:  # truncated or corrupt data, unreadable file
-        raise ValueError(f"{path}: not a readable image ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - truncated or corrupt data: Pillow raises OSError, SyntaxError, ...
+        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
     finally:
         Image.MAX_IMAGE_PIXELS = previous
     if min(array.shape[:2]) < 8:

@@ -219,3 +219,19 @@ def test_targets_of_a_data_set_remade_in_place_are_refused(registered, tmp_path,
     assert _train(tmp_path, config, "a", "reg") == 2
     assert (f"{tmp_path / 'reg'}: targets registered from the data set that was at {tmp_path / 'a'} before its "
             f"samples changed") in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("data", [
+    b"\x89PNG\r\n\x1a\n\x00\x00\x00\x00IHDR",  # Pillow: ValueError "Truncated IHDR chunk"
+    b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00\x00@\x00\x00\x000\x08\x02\x00\x00\x00.)\xebH\x00\x00\x00\x00IDAT"
+    b"\x00\x00\x00\x00\x00\x00\x00\x00",  # Pillow: SyntaxError "broken PNG file"
+])
+def test_corrupt_pngs_the_fuzzer_found_are_errors_naming_the_file(tmp_path, data):
+    from d3dmm.image_io import check_image_file, read_image
+
+    path = tmp_path / "x.png"
+    path.write_bytes(data)
+    with pytest.raises(ValueError, match="not a readable image") as info:
+        check_image_file(path)
+        read_image(path)
+    assert str(info.value).startswith(f"{path}: not a readable image (")
