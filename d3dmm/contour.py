@@ -13,12 +13,17 @@ nearest each image point.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from .landmarks import JAW
 
 CHIN = 8
 CONTOUR = tuple(i for i in JAW if i != CHIN)
+
+
+_CACHE = weakref.WeakKeyDictionary()  # model -> its default candidates
 
 
 def contour_candidates(model, band_mm=None):
@@ -33,8 +38,12 @@ def contour_candidates(model, band_mm=None):
     Returns
     -------
     dict of int -> (c,) int
-        iBUG index to vertex indices (the landmark's own vertex included).
+        iBUG index to vertex indices (the landmark's own vertex included). With the default
+        band, computed once per model (fits and training call this for every start).
     """
+    if band_mm is None and model in _CACHE:
+        return _CACHE[model]
+    default = band_mm is None
     mean = model.mean
     if band_mm is None:
         tri = model.triangles
@@ -49,33 +58,33 @@ def contour_candidates(model, band_mm=None):
         side = 1.0 if p[0] >= 0 else -1.0
         strip = (np.abs(mean[:, 1] - p[1]) <= band_mm) & (mean[:, 0] * side >= 0.5 * abs(p[0]))
         out[i] = np.union1d(np.flatnonzero(strip), [vid])
+    if default:
+        _CACHE[model] = out
     return out
 
 
-def outline_vertices(candidates, vertices, rotation, mean_x=None):
+def outline_vertices(candidates, vertices, rotation):
     """The candidate of each jaw landmark that lies on the outline under ``rotation``.
 
     Parameters
     ----------
     candidates : dict of int -> (c,) int
-        From :func:`contour_candidates`.
+        From :func:`contour_candidates` (or indices into ``vertices`` alike).
     vertices : (n, 3) float, mm, model frame
         The shape.
     rotation : (3, 3) float
-    mean_x : dict of int -> float, optional
-        The side of each landmark (the sign of its x on the mean); default the sign of the
-        shape's x at the candidates' mean.
 
     Returns
     -------
     dict of int -> int
         iBUG index to vertex index.
     """
-    axis = np.asarray(rotation)[:2, 0]
-    axis = axis / max(np.linalg.norm(axis), 1e-12)
+    rotation = np.asarray(rotation)
+    axis = rotation[:2, 0] / max(np.linalg.norm(rotation[:2, 0]), 1e-12)
     out = {}
     for i, cand in candidates.items():
         pts = vertices[cand]
-        side = np.sign(mean_x[i]) if mean_x is not None else np.sign(pts[:, 0].mean())
-        out[i] = int(cand[np.argmax(side * ((pts @ np.asarray(rotation).T)[:, :2] @ axis))])
+        # A strip lies wholly on its side of the face (at least half the landmark's |x| out).
+        side = np.sign(pts[:, 0].mean())
+        out[i] = int(cand[np.argmax(side * ((pts @ rotation.T)[:, :2] @ axis))])
     return out

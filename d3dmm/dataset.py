@@ -130,12 +130,7 @@ class Dataset:
         path = self.targets / "settings.json"
         if not path.is_file():
             raise ValueError(f"{path}: no such file (is {self.targets} the output of d3dmm register?)")
-        try:
-            settings = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
-            raise ValueError(f"{path}: not a readable settings file ({exc})") from None
-        if not isinstance(settings, dict):
-            raise ValueError(f"{path}: expected a JSON object")
+        settings = read_settings(path)
         if not self.made_from(settings):
             where = settings.get("data")
             what = (f"from the data set that was at {self.path} before its samples changed"
@@ -145,6 +140,17 @@ class Dataset:
         if model_fingerprint is not None and settings.get("model") != model_fingerprint:
             raise ValueError(f"{self.targets}: targets registered with another model (fingerprint "
                              f"{settings.get('model')}) than the one given ({model_fingerprint})")
+
+
+def read_settings(path):
+    """A ``settings.json`` as a dict; unreadable, not JSON or not an object is a ``ValueError`` naming it."""
+    try:
+        settings = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
+        raise ValueError(f"{path}: not a readable settings file ({exc})") from None
+    if not isinstance(settings, dict):
+        raise ValueError(f"{path}: not a readable settings file (expected a JSON object)")
+    return settings
 
 
 def guard_settings(path, settings, what, compare=None):
@@ -164,12 +170,9 @@ def guard_settings(path, settings, what, compare=None):
     path = Path(path)
     expected = json.loads(json.dumps(settings))
     if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
-            raise ValueError(f"{path}: not a readable settings file ({exc})") from None
+        old = read_settings(path)
         keys = expected.keys() if compare is None else compare
-        if not isinstance(old, dict) or any(old.get(k) != expected.get(k) for k in keys):
+        if any(old.get(k) != expected.get(k) for k in keys):
             raise ValueError(f"{path}: {what}; use a new --out directory")
     else:
         write_json(path, expected)

@@ -63,7 +63,6 @@ class Fitter:
         self._face_detector = face_detector
         self.landmarker = landmarker or detector
         self._constants = cascade.prepare(model)
-        self._contour = None  # the model's outline candidates, for a contour-aware start
 
     # -- fitting ---------------------------------------------------------------
     @property
@@ -75,12 +74,7 @@ class Fitter:
     def initial_estimate(self, landmarks):
         """The cascade's start from 2D landmarks: ``(alpha_std (n_shape,), pose)``."""
         start = self.start
-        if start["kind"] == "landmark_contour_fit" and self._contour is None:
-            from .contour import contour_candidates
-
-            self._contour = contour_candidates(self.model)
-        return cascade_start(self.model, landmarks, self.cascade.n_shape, start["kind"], start["sigma_mm"],
-                             contour=self._contour)
+        return cascade_start(self.model, landmarks, self.cascade.n_shape, start["kind"], start["sigma_mm"])
 
     def fit(self, image, landmarks=None, box=None):
         """Fit the model to one image.

@@ -83,17 +83,16 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         rows_of = {i: int(np.flatnonzero(use == i)[0]) for i in contour}
         every = np.unique(np.concatenate(list(contour.values()))) if contour else np.zeros(0, int)
         local = model.submodel(every, k)
-        where = {v: j for j, v in enumerate(every.tolist())}
-        sides = {i: model.mean[model.landmark_ids[i], 0] for i in contour}
+        local_basis = local.basis.reshape(-1, 3, k)
+        contour = {i: np.searchsorted(every, c) for i, c in contour.items()}  # indices into `every`
         mean, basis = mean.copy(), basis.copy()
     for _ in range(iterations):
         if contour:
             # The jaw's vertices follow the outline of the current shape at the current pose.
-            shape = np.full((model.n_vertices, 3), np.nan)
-            shape[every] = local.mean + (local.basis @ alpha).reshape(-1, 3)
-            for i, v in outline_vertices(contour, shape, rot, sides).items():
-                mean[rows_of[i]] = local.mean[where[v]]
-                basis[rows_of[i]] = local.basis.reshape(-1, 3, k)[where[v]]
+            shape = local.mean + local_basis @ alpha
+            for i, j in outline_vertices(contour, shape, rot).items():
+                mean[rows_of[i]] = local.mean[j]
+                basis[rows_of[i]] = local_basis[j]
         s = np.exp(log_s)
         x = (mean + basis @ alpha) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
@@ -126,7 +125,7 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
 START_KINDS = ("landmark_fit", "landmark_contour_fit", "mean_shape")
 
 
-def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, contour=None):
+def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
     """The cascade's starting estimate from 2D landmarks.
 
     Parameters
@@ -143,8 +142,6 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, 
     sigma_mm : float, mm
         The landmarks' noise on the face (``landmark_fit``): the prior's weight is
         ``(sigma_mm * s)^2`` px^2, with ``s`` the mean shape's pose scale in px per mm.
-    contour : dict, optional
-        The model's outline candidates (:func:`d3dmm.contour.contour_candidates`), when known.
 
     Returns
     -------
@@ -154,13 +151,14 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, 
     alpha, pose = mean_shape_fit(model, landmarks)
     k = min(n_shape, model.n_components)
     if kind in ("landmark_fit", "landmark_contour_fit"):
-        if kind == "landmark_contour_fit" and contour is None:
+        contour = None
+        if kind == "landmark_contour_fit":
             from .contour import contour_candidates
 
-            contour = contour_candidates(model)
+            contour = contour_candidates(model)  # cached per model
         alpha, pose = landmark_linear_fit(model, landmarks, lam=(sigma_mm * np.exp(pose.log_scale)) ** 2,
                                           n_components=k, pose=pose,
-                                          contour=contour if kind == "landmark_contour_fit" else None)
+                                          contour=contour)
     elif kind != "mean_shape":
         raise ValueError(f"cascade start: expected one of {', '.join(START_KINDS)}, got {kind!r}")
     out = np.zeros(n_shape)

@@ -8,7 +8,6 @@ on; ``OUT/summary.json`` gives counts, failures, mean residuals and time.
 
 from __future__ import annotations
 
-import json
 import time
 import traceback
 from contextlib import nullcontext
@@ -20,7 +19,7 @@ from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
 from d3dmm.contour import CONTOUR
-from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, target_path
+from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, read_settings, target_path
 from d3dmm.fileio import NpzReader, write_json
 from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
 from d3dmm.orphans import exit_with_parent
@@ -148,13 +147,8 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     config_dict = asdict(config)
     refusal = f"{out_dir} holds targets made from other data, model or settings"
     settings_path = out_dir / "settings.json"
-    if settings_path.is_file():  # the same data set, wherever it now is
-        try:
-            earlier = json.loads(settings_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{settings_path}: not a readable settings file ({exc})") from None
-        if not isinstance(earlier, dict) or not data.made_from(earlier):
-            raise ValueError(f"{settings_path}: {refusal}; use a new --out directory")
+    if settings_path.is_file() and not data.made_from(read_settings(settings_path)):  # the same data, wherever it is
+        raise ValueError(f"{settings_path}: {refusal}; use a new --out directory")
     guard_settings(settings_path, {"data": str(data_dir.resolve()), "model": fingerprint,
                                    "data_manifest": manifest_fingerprint(data.manifest),
                                    "registration": config_dict, "model_source": str(model_source or "given")},

@@ -132,30 +132,14 @@ def annotated_landmarks(model, vertices, pose, landmarks_vertices, jitter, rng):
     -------
     (68, 2) float, px; NaN where the model defines no landmark
     """
-    from d3dmm.contour import outline_vertices
+    from d3dmm.contour import contour_candidates, outline_vertices
 
     out = landmarks_vertices.copy()
-    rotation = pose.rotation
-    sides = {i: model.mean[model.landmark_ids[i], 0] for i in range(68) if model.landmark_ids[i] >= 0}
-    candidates = _candidates(model)
-    for i, v in outline_vertices(candidates, vertices, rotation, sides).items():
+    for i, v in outline_vertices(contour_candidates(model), vertices, pose.rotation).items():
         out[i] = pose.project(vertices[[v]])[0]
     eyes = out[[36, 45]]
     scale = float(np.linalg.norm(eyes[0] - eyes[1])) if np.isfinite(eyes).all() else pose.scale * 90.0
     return out + rng.normal(0.0, jitter * scale, out.shape)
-
-
-_CANDIDATES = {}
-
-
-def _candidates(model):
-    """The model's outline candidates, computed once per model and process."""
-    key = id(model)
-    if key not in _CANDIDATES:
-        from d3dmm.contour import contour_candidates
-
-        _CANDIDATES[key] = (model, contour_candidates(model))
-    return _CANDIDATES[key][1]
 
 
 def _complete_meta(path):

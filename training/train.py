@@ -95,18 +95,12 @@ def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shif
     -------
     list of (sample index, landmarks (68, 2), ((n_shape,) float std, WeakPerspectivePose))
     """
-    contour = None
-    if start["kind"] == "landmark_contour_fit":
-        from d3dmm.contour import contour_candidates
-
-        contour = contour_candidates(fitter_model)
     out = []
     for i, s in enumerate(samples):
         box = landmark_box(s.landmarks[detector.indices])
         for _ in range(n):
             lm = detector.detect(s.image, disturb_box(box, rng, box_scale, box_shift))
-            out.append((i, lm, cascade_start(fitter_model, lm, n_shape, start["kind"], start["sigma_mm"],
-                                             contour=contour)))
+            out.append((i, lm, cascade_start(fitter_model, lm, n_shape, start["kind"], start["sigma_mm"])))
     return out
 
 
