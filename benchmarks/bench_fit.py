@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from d3dmm.builtin import builtin_model
-from d3dmm.canonical import landmark_box
+from d3dmm.io.builtin import builtin_model
+from d3dmm.fit.canonical import landmark_box
 from d3dmm.config import CascadeConfig, Config
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.sample import load_sample
-from d3dmm.render import set_raycast_threads
-from training.detector import disturb_box
-from training.synth import synthesize
-from training.train import load_training_set, train_fitter
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.io.sample import load_sample
+from d3dmm.render.renderer import set_raycast_threads
+from d3dmm.training.detector import disturb_box
+from d3dmm.training.synth import synthesize
+from d3dmm.training.train import load_training_set, train_fitter
 
 
 def make_data(out, identities, per, seed):
@@ -93,7 +93,7 @@ def main():
         times, eos_times = [], []
         eos = None
         try:
-            from training.eos_baseline import EosFitter
+            from d3dmm.training.eos_baseline import EosFitter
 
             eos = EosFitter(model, fitter.cascade.n_shape)
         except ImportError:

@@ -53,7 +53,7 @@ def fetch_photos(cache):
 
 def annotation(folder, name):
     """(68, 2) px, 0-based: the .pts (x y, 1-based) or lenna's .ljson (y, x)."""
-    from d3dmm.pts import read_pts
+    from d3dmm.io.pts import read_pts
 
     if name == "lenna":
         data = json.loads((folder / "lenna.ljson").read_text())
@@ -73,7 +73,7 @@ def covers(box, truth):
 def compare_detectors(folder, photos, no_face):
     """Per face detector: annotated faces found, false positives in photos without a face,
     and milliseconds on the full-HD photo (one core)."""
-    from d3dmm.face_detector import FACE_DETECTORS, make_face_detector
+    from d3dmm.fit.face_detector import FACE_DETECTORS, make_face_detector
 
     out = {}
     for name in FACE_DETECTORS:
@@ -104,11 +104,11 @@ def main():
     import cv2
     from threadpoolctl import threadpool_limits
 
-    from d3dmm.builtin import cache_dir
-    from d3dmm.image_io import read_image
-    from d3dmm.fitter import NoFaceError
-    from d3dmm.landmarker import default_landmarker
-    from training.default_fitter import default_fitter
+    from d3dmm.io.builtin import cache_dir
+    from d3dmm.io.image_io import read_image
+    from d3dmm.fit.fitter import NoFaceError
+    from d3dmm.fit.landmarker import default_landmarker
+    from d3dmm.training.default_fitter import default_fitter
 
     folder = fetch_photos(cache_dir() / "photos")
     if folder is None:
@@ -119,13 +119,13 @@ def main():
     fitter.landmarker = default_landmarker(fitter.detector)
     eos = None
     try:
-        from training.eos_baseline import EosFitter
+        from d3dmm.training.eos_baseline import EosFitter
 
         eos = EosFitter(fitter.model, fitter.cascade.n_shape, contour=True)  # dlib's jaw is on the outline
     except ImportError:
         pass
-    from d3dmm.landmark_fit import landmark_linear_fit
-    from d3dmm.result import FitResult
+    from d3dmm.fit.landmark_fit import landmark_linear_fit
+    from d3dmm.fit.result import FitResult
 
     out = {"face_detector": fitter.face_detector.name, "landmarker": fitter.landmarker.name, "images": {}}
     import os

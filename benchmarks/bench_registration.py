@@ -20,14 +20,14 @@ import trimesh
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from d3dmm.builtin import builtin_model
+from d3dmm.io.builtin import builtin_model
 from d3dmm.config import Config, RegistrationConfig
-from d3dmm.metrics import fitted_depth, outline_band, region_masks, rmse
-from d3dmm.render import set_raycast_threads
-from d3dmm.sample import load_sample
-from registration.batch import register_dataset
-from registration.register import register, usable_landmarks
-from training.synth import synthesize
+from d3dmm.evaluation.metrics import fitted_depth, outline_band, region_masks, rmse
+from d3dmm.render.renderer import set_raycast_threads
+from d3dmm.io.sample import load_sample
+from d3dmm.registration.batch import register_dataset
+from d3dmm.registration.register import register, usable_landmarks
+from d3dmm.training.synth import synthesize
 
 HOLE_MM = 1.5
 

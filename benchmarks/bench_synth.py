@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from d3dmm.builtin import builtin_model
+from d3dmm.io.builtin import builtin_model
 from d3dmm.config import Config
-from training.synth import synthesize
+from d3dmm.training.synth import synthesize
 
 
 def run(n_identities, per, jobs, out, defects="typical"):

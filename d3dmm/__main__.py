@@ -1,5 +1,5 @@
 import sys
 
-from .cli import main
+from d3dmm.cli.main import main
 
 sys.exit(main())

@@ -177,7 +177,7 @@ class CascadeConfig:
     min_improvement: float = 0.01
     held_out_fraction: float = 0.2  # identities that choose lambda and stop the cascade
     lambdas: list = field(default_factory=lambda: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0])
-    features: str = "hog"  # a kind of d3dmm.features.FEATURES: "hog", or "patches" (raw intensity cells)
+    features: str = "hog"  # a kind of d3dmm.fit.features.FEATURES: "hog", or "patches" (raw intensity cells)
     updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
     per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
     photometric: bool = False  # disturb the cascade's training images as photos differ from renders
@@ -191,7 +191,7 @@ class CascadeConfig:
         for key in ("stages", "shape_components", "augmentations", "detector_stages", "detector_perturbations",
                     "min_identities", "min_samples"):
             _positive(where, key, getattr(self, key))
-        from .landmark_fit import START_KINDS
+        from d3dmm.fit.landmark_fit import START_KINDS
 
         if self.start not in START_KINDS:
             raise ValueError(f"{where} start: expected one of {', '.join(START_KINDS)}, got {self.start!r}")
@@ -201,7 +201,7 @@ class CascadeConfig:
             raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
         if not self.lambdas or any(v <= 0 for v in self.lambdas):
             raise ValueError(f"{where} lambdas: expected positive values, got {self.lambdas}")
-        from .features import FEATURES
+        from d3dmm.fit.features import FEATURES
 
         if self.features not in FEATURES:
             raise ValueError(f"{where} features: expected one of {', '.join(FEATURES)}, got {self.features!r}")
@@ -245,7 +245,7 @@ class EvaluationConfig:
 
 @dataclass
 class MffConfig:
-    """``[mff]``: the analysis-by-synthesis baseline (``training.mff``)."""
+    """``[mff]``: the analysis-by-synthesis baseline (``d3dmm.training.mff``)."""
 
     shape_components: int = 40  # shape components refined (the rest keep the start's values)
     albedo_components: int = 10  # albedo components fitted (models without albedo: a constant)

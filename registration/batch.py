@@ -18,13 +18,14 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import RegistrationConfig
-from d3dmm.landmarks import SLIDING
-from d3dmm.dataset import Dataset, guard_settings, manifest_fingerprint, read_settings, target_path
-from d3dmm.fileio import NpzReader, write_json
-from d3dmm.model_io import cached_model, load_model, model_fingerprint, save_model_npz
+from d3dmm.core.landmarks import SLIDING
+from d3dmm.io.dataset import Dataset, guard_settings, manifest_fingerprint, read_settings, target_path
+from d3dmm.io.fileio import NpzReader, write_json
+from d3dmm.io.model_io import model_fingerprint, save_model_npz
+from d3dmm.io.models import cached_model, load_model
 from d3dmm.orphans import exit_with_parent
-from d3dmm.sample import load_sample
-from d3dmm.targets import Target, load_target, save_target
+from d3dmm.io.sample import load_sample
+from d3dmm.io.targets import Target, load_target, save_target
 
 from .register import register
 
@@ -32,7 +33,7 @@ def register_one(model_path, sample_path, out_path, config_dict, single_thread=F
     """Register one sample file and write its target; returns a result record (never raises).
 
     ``annotated``: the sample's landmarks are annotated as people do, and those without a
-    fixed vertex (:data:`d3dmm.landmarks.SLIDING`: the jaw on the outline, which lifted to 3D
+    fixed vertex (:data:`d3dmm.core.landmarks.SLIDING`: the jaw on the outline, which lifted to 3D
     lands on the scan's edge or behind it; the brows' upper edge; the nose ridge as seen)
     are left out, and the others weigh ``annotated_landmark_weight`` in the 3DMM fits.
     """

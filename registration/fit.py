@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.rotation import matrix_to_rotvec, rotvec_to_matrix
-from d3dmm.similarity import similarity
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.core.similarity import similarity
 
 
 @dataclass(frozen=True, eq=False)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.landmarks import N_LANDMARKS
+from d3dmm.core.landmarks import N_LANDMARKS
 
 
 def lift_landmarks(points, landmarks, window=1, min_valid=5, spike_mm=5.0):

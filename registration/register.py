@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from d3dmm.config import RegistrationConfig
-from d3dmm.render import vertex_normals
+from d3dmm.render.renderer import vertex_normals
 
 from .fit import ModelFit, fit_model
 from .lift import lift_landmarks

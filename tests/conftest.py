@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from d3dmm.builtin import build_builtin_model
+from d3dmm.io.builtin import build_builtin_model
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.landmark_fit import landmark_linear_fit, mean_shape_fit
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.fit.landmark_fit import landmark_linear_fit, mean_shape_fit
 
 
 def test_linear_fit_explains_exact_landmarks(small_model):

@@ -5,7 +5,7 @@ import sys
 import pytest
 
 from d3dmm import __version__
-from d3dmm.cli import main
+from d3dmm.cli.main import main
 
 
 def test_version():
@@ -70,9 +70,9 @@ def test_train_and_fit_commands(tmp_path, capsys):
     import cv2
     import numpy as np
 
-    from d3dmm.canonical import landmark_box
-    from d3dmm.pts import read_pts
-    from d3dmm.sample import load_sample
+    from d3dmm.fit.canonical import landmark_box
+    from d3dmm.io.pts import read_pts
+    from d3dmm.io.sample import load_sample
 
     config = tmp_path / "c.toml"
     config.write_text("[model]\nidentities = 20\nspacing_mm = 3.0\n[data]\nheight = 240\nwidth = 320\npixels_per_mm = 0.9\n"
@@ -123,7 +123,7 @@ def test_bad_options_and_files_are_one_line_errors(tmp_path, capsys):
 def test_outputs_follow_the_umask(tmp_path):
     import os
 
-    from d3dmm.fileio import write_json
+    from d3dmm.io.fileio import write_json
 
     old = os.umask(0o027)
     try:

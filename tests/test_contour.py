@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 from d3dmm.config import Config
-from d3dmm.contour import CONTOUR, contour_candidates, outline_vertices
-from d3dmm.landmark_fit import landmark_linear_fit
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.sample import load_sample
-from training.annotation import annotator_offsets
-from training.synth import synthesize
+from d3dmm.core.contour import CONTOUR, contour_candidates, outline_vertices
+from d3dmm.fit.landmark_fit import landmark_linear_fit
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.io.sample import load_sample
+from d3dmm.training.annotation import annotator_offsets
+from d3dmm.training.synth import synthesize
 
 
 def test_the_outline_vertex_is_the_farthest_out_of_its_strip(small_model):
@@ -100,7 +100,7 @@ def test_the_landmark_convention_is_checked():
 def test_eos_edge_topology_matches_trimesh(small_model):
     import trimesh
 
-    from training.eos_baseline import edge_topology
+    from d3dmm.training.eos_baseline import edge_topology
 
     faces, vertices = edge_topology(small_model.triangles)
     mesh = trimesh.Trimesh(small_model.mean, small_model.triangles, process=False)
@@ -117,7 +117,7 @@ def test_eos_edge_topology_matches_trimesh(small_model):
 
 def test_eos_fits_with_its_contour_on_annotated_landmarks(conventions, small_model):
     pytest.importorskip("eos")
-    from training.eos_baseline import EosFitter
+    from d3dmm.training.eos_baseline import EosFitter
 
     fitter = EosFitter(small_model, 10, contour=True)
     assert fitter.contour is not None
@@ -130,8 +130,8 @@ def test_eos_fits_with_its_contour_on_annotated_landmarks(conventions, small_mod
 
 def test_registration_leaves_out_the_sliding_points_of_annotated_landmarks(default_model, tmp_path):
     small_model = default_model  # the built-in mesh reaches past the jaw, as the demo's
-    from d3dmm.targets import load_target
-    from registration.batch import register_one
+    from d3dmm.io.targets import load_target
+    from d3dmm.registration.batch import register_one
 
     c = Config()
     c.data.identities, c.data.samples_per_identity, c.data.seed = 3, 1, 5  # the default image size

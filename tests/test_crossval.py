@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from d3dmm.config import load_config
-from d3dmm.model_io import load_model_npz
-from training.crossval import crossval, evaluate, identity_folds
-from training.train import load_training_set, train_fitter
+from d3dmm.io.model_io import load_model_npz
+from d3dmm.training.crossval import crossval, evaluate, identity_folds
+from d3dmm.training.train import load_training_set, train_fitter
 
 CONFIG = """
 [model]
@@ -98,7 +98,7 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
 
 
 def test_learning_curve_trains_on_the_first_n_identities_and_resumes(tmp_path):
-    from training.learning_curve import check_sizes, learning_curve
+    from d3dmm.training.learning_curve import check_sizes, learning_curve
 
     path = tmp_path / "c.toml"
     path.write_text(CONFIG)

@@ -4,15 +4,15 @@ import shutil
 import numpy as np
 import pytest
 
-from d3dmm.canonical import landmark_box
+from d3dmm.fit.canonical import landmark_box
 from d3dmm.config import CascadeConfig, Config
-from d3dmm.fitter import Fitter
+from d3dmm.fit.fitter import Fitter
 import d3dmm
-from d3dmm.sample import load_sample
-from training.detector import disturb_box
-from training.ridge import ridge_fit
-from training.synth import synthesize
-from training.train import load_training_set, train_fitter
+from d3dmm.io.sample import load_sample
+from d3dmm.training.detector import disturb_box
+from d3dmm.training.ridge import ridge_fit
+from d3dmm.training.synth import synthesize
+from d3dmm.training.train import load_training_set, train_fitter
 
 
 def _data(root, small_model, identities, seed):
@@ -155,7 +155,7 @@ def test_bad_fit_input(trained, kwargs, message):
 
 
 def test_fit_stage_matches_ridge_on_all_training_rows():
-    from training.ridge import fit_stage
+    from d3dmm.training.ridge import fit_stage
 
     rng = np.random.default_rng(2)
     x, y = rng.normal(size=(60, 200)), rng.normal(size=(60, 2))
@@ -171,7 +171,7 @@ def test_fit_stage_matches_ridge_on_all_training_rows():
 def test_fit_stage_chooses_lambda_per_target(n, d):
     # Column 0 is a clean linear signal (small lambda wins); column 1 is pure noise,
     # which only a large lambda keeps from being fitted.
-    from training.ridge import fit_stage
+    from d3dmm.training.ridge import fit_stage
 
     rng = np.random.default_rng(5)
     x = rng.normal(size=(n, d))
@@ -202,7 +202,7 @@ def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
 
 
 def test_patch_cells_are_mean_grey_levels():
-    from d3dmm.hog import PatchImage
+    from d3dmm.fit.hog import PatchImage
 
     gray = np.random.default_rng(4).random((60, 70)).astype(np.float32)
     cells = PatchImage(gray).cells(np.array([[30.2, 25.2]]), 6, 4)[0, ..., 0]
@@ -236,7 +236,7 @@ def test_patches_and_the_fixed_updater_train_save_and_load(trained, small_model,
 
 
 def test_a_column_keeps_the_common_lambda_unless_its_own_is_clearly_better():
-    from training.ridge import choose_lambdas
+    from d3dmm.training.ridge import choose_lambdas
 
     # Held-out errors of 3 lambdas (rows) for 3 columns; the common lambda (lowest mean) is 10.
     errors = np.array([[1.050, 0.995, 0.90],
@@ -250,8 +250,8 @@ def test_a_column_keeps_the_common_lambda_unless_its_own_is_clearly_better():
 
 
 def test_canonical_parameters_map_back_to_the_image():
-    from d3dmm.cascade import Cascade, to_canonical_pose
-    from d3dmm.pose import WeakPerspectivePose
+    from d3dmm.fit.cascade import Cascade, to_canonical_pose
+    from d3dmm.core.pose import WeakPerspectivePose
 
     cascade = Cascade(3, np.arange(68))
     pose = WeakPerspectivePose.from_euler(1.7, yaw=20, pitch=-5, roll=8, tx=300, ty=210)
@@ -271,7 +271,7 @@ class _TwoFaces:
         self.box = box
 
     def detect(self, image):
-        from d3dmm.face_detector import Face
+        from d3dmm.fit.face_detector import Face
 
         x0, y0, x1, y1 = self.box
         return [Face((x0 + 2, y0 + 2, x1 + 2, y1 + 2), 0.5), Face(self.box, 0.9)][::-1]
@@ -280,9 +280,9 @@ class _TwoFaces:
 def test_every_face_found_is_fitted_in_score_order(trained, tmp_path, capsys):
     import cv2
 
-    from d3dmm.cli import EXIT_NO_FACE, main
-    from d3dmm.fitter import NoFaceError
-    from d3dmm.pts import read_pts
+    from d3dmm.cli.main import EXIT_NO_FACE, main
+    from d3dmm.fit.fitter import NoFaceError
+    from d3dmm.io.pts import read_pts
 
     fitter, _, test = trained
     fitter = Fitter(fitter.model, fitter.detector, fitter.cascade, fitter.meta)  # not the shared one's detector
@@ -324,8 +324,8 @@ def test_dlib_detector_and_landmarker_on_a_photo():
     pytest.importorskip("face_recognition_models")
     from skimage import data
 
-    from d3dmm.face_detector import DlibFaceDetector
-    from d3dmm.landmarker import DlibLandmarker
+    from d3dmm.fit.face_detector import DlibFaceDetector
+    from d3dmm.fit.landmarker import DlibLandmarker
 
     photo = data.astronaut()  # a portrait shipped with scikit-image
     faces = DlibFaceDetector().detect(photo)
@@ -340,10 +340,10 @@ def test_dlib_detector_and_landmarker_on_a_photo():
 
 
 def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch):
-    import d3dmm.face_detector as fd
+    import d3dmm.fit.face_detector as fd
     import training.box_correction as bc
-    from d3dmm.face_detector import Face, corrected_box
-    from training.train import TrainingImage
+    from d3dmm.fit.face_detector import Face, corrected_box
+    from d3dmm.training.train import TrainingImage
 
     class HighBoxes:
         """A face detector whose box is 1.25 times the landmark box, its centre 20% higher."""
@@ -381,8 +381,8 @@ def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch
 
 
 def test_cascade_starts_from_the_landmark_fit_it_was_trained_with(trained, tmp_path):
-    from d3dmm.contour import contour_candidates
-    from d3dmm.landmark_fit import cascade_start, landmark_linear_fit, mean_shape_fit
+    from d3dmm.core.contour import contour_candidates
+    from d3dmm.fit.landmark_fit import cascade_start, landmark_linear_fit, mean_shape_fit
 
     fitter, _, test = trained
     assert fitter.start == {"kind": "landmark_contour_fit", "sigma_mm": 6.0}
@@ -416,8 +416,8 @@ def test_the_start_is_checked_in_the_config():
 
 
 def test_a_batch_names_its_outputs_uniquely_and_keeps_earlier_runs(trained, tmp_path, capsys):
-    from d3dmm.cli import EXIT_FAILED, main
-    from d3dmm.fileio import output_stems
+    from d3dmm.cli.main import EXIT_FAILED, main
+    from d3dmm.io.fileio import output_stems
 
     fitter, _, test = trained
     fitter.save(tmp_path / "f.npz")

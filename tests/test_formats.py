@@ -8,10 +8,11 @@ import pytest
 import scipy.io
 
 from d3dmm.config import load_config
-from d3dmm.frgc import read_abs, read_frgc_sample, write_abs
-from d3dmm.model_io import load_bfm2009, load_bfm2017, load_model, load_model_npz, read_landmark_mapping, save_model_npz
-from d3dmm.pts import read_pts, write_pts
-from d3dmm.sample import Sample, load_sample, save_sample
+from d3dmm.io.frgc import read_abs, read_frgc_sample, write_abs
+from d3dmm.io.model_io import load_bfm2009, load_bfm2017, load_model_npz, read_landmark_mapping, save_model_npz
+from d3dmm.io.models import load_model
+from d3dmm.io.pts import read_pts, write_pts
+from d3dmm.io.sample import Sample, load_sample, save_sample
 
 
 def _sample(h=20, w=30, rng=None):
@@ -85,7 +86,7 @@ def test_bad_sample_fields(tmp_path, change, message):
     ],
 )
 def test_training_reads_image_and_landmarks_only(tmp_path, change, message):
-    from d3dmm.sample import load_image_and_landmarks
+    from d3dmm.io.sample import load_image_and_landmarks
 
     path = tmp_path / "s.npz"
     s = _sample()
@@ -382,7 +383,7 @@ def test_config_defaults_and_int_as_float(tmp_path):
 def test_mesh_export_keeps_vertex_order(tmp_path, small_model, suffix):
     import trimesh
 
-    from d3dmm.mesh_io import export_mesh
+    from d3dmm.io.mesh_io import export_mesh
 
     path = tmp_path / f"face{suffix}"
     export_mesh(path, small_model.mean, small_model.triangles, colors=small_model.albedo_mean)

@@ -151,13 +151,13 @@ def _fields(path):
 @pytest.fixture(scope="module")
 def files(small_model, tmp_path_factory):
     from d3dmm.config import Config
-    from d3dmm.frgc import write_abs
-    from d3dmm.model_io import save_model_npz
-    from d3dmm.pose import WeakPerspectivePose
-    from d3dmm.pts import write_pts
-    from d3dmm.targets import Target, save_target
-    from training.synth import synthesize
-    from training.train import load_training_set, train_fitter
+    from d3dmm.io.frgc import write_abs
+    from d3dmm.io.model_io import save_model_npz
+    from d3dmm.core.pose import WeakPerspectivePose
+    from d3dmm.io.pts import write_pts
+    from d3dmm.io.targets import Target, save_target
+    from d3dmm.training.synth import synthesize
+    from d3dmm.training.train import load_training_set, train_fitter
 
     root = tmp_path_factory.mktemp("fuzz")
     config = Config()
@@ -202,25 +202,25 @@ def _npz_case(files, name, load):
 
 
 def test_sample_files(files):
-    from d3dmm.sample import load_sample
+    from d3dmm.io.sample import load_sample
 
     _npz_case(files, "ds/samples/000000.npz", load_sample)
 
 
 def test_model_files(files):
-    from d3dmm.model_io import load_model
+    from d3dmm.io.models import load_model
 
     _npz_case(files, "model.npz", load_model)
 
 
 def test_target_files(files):
-    from d3dmm.targets import load_target
+    from d3dmm.io.targets import load_target
 
     _npz_case(files, "target.npz", load_target)
 
 
 def test_fitter_files(files):
-    from d3dmm.fitter import Fitter
+    from d3dmm.fit.fitter import Fitter
 
     _npz_case(files, "fitter.npz", Fitter.load)
 
@@ -240,14 +240,14 @@ def _text_case(files, name, load, alphabet=None):
 
 
 def test_pts_files(files):
-    from d3dmm.pts import read_pts
+    from d3dmm.io.pts import read_pts
 
     _text_case(files, "a.pts", read_pts, alphabet="0123456789.-+e nan{}:_version\n")
     _text_case(files, "a.pts", lambda p: read_pts(p, allow_nan=True))
 
 
 def test_abs_files(files):
-    from d3dmm.frgc import read_abs
+    from d3dmm.io.frgc import read_abs
 
     _text_case(files, "a.abs", read_abs, alphabet="0123456789.-e rowscolumnpixels(flagXYZ):\n")
 
@@ -299,7 +299,7 @@ def test_toml_configs():
 
 
 def test_manifests(files):
-    from d3dmm.dataset import Dataset
+    from d3dmm.io.dataset import Dataset
 
     manifest = json.loads((files / "ds" / "manifest.json").read_text())
 
@@ -337,8 +337,8 @@ def image_files(draw):
 
 
 def test_image_files(files):
-    from d3dmm.canonical import check_image
-    from d3dmm.image_io import check_image_file, read_image
+    from d3dmm.fit.canonical import check_image
+    from d3dmm.io.image_io import check_image_file, read_image
 
     valid = [(files / "a.png").read_bytes(), (files / "a.jpg").read_bytes()]
 

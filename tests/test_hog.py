@@ -1,7 +1,7 @@
 import numpy as np
 from skimage.feature import hog
 
-from d3dmm.hog import HogImage
+from d3dmm.fit.hog import HogImage
 
 
 def test_cells_match_scikit_image():

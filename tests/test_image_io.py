@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from d3dmm.image_io import read_image
+from d3dmm.io.image_io import read_image
 
 
 def _photo():
@@ -73,7 +73,7 @@ def test_bad_files_are_clear_errors(tmp_path):
 
 
 def test_fit_checks_photo_headers_before_loading_a_fitter(tmp_path, capsys):
-    from d3dmm.cli import main
+    from d3dmm.cli.main import main
 
     _png_declaring(tmp_path / "huge.png", 20000, 20000)
     (tmp_path / "notes.jpg").write_text("not a picture")

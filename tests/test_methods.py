@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from d3dmm.config import load_config
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.result import FitResult
-from d3dmm.landmark_fit import mean_shape_fit
-from training.cascade import learn_stages
-from training.crossval import bootstrap_ratio, crossval, summarise
-from training.methods import registry
-from training.methods.base import FittingMethod, Start
-from training.regressors import FixedLearner, RidgeLearner
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.fit.result import FitResult
+from d3dmm.fit.landmark_fit import mean_shape_fit
+from d3dmm.training.cascade import learn_stages
+from d3dmm.training.crossval import bootstrap_ratio, crossval, summarise
+from d3dmm.training.methods import registry
+from d3dmm.training.methods.base import FittingMethod, Start
+from d3dmm.training.regressors import FixedLearner, RidgeLearner
 
 from test_crossval import CONFIG
 
@@ -57,7 +57,7 @@ def test_a_method_added_through_the_registry_is_scored_reported_and_plotted(tmp_
 
 
 def test_unknown_and_unavailable_methods_are_clear_errors(tmp_path, monkeypatch, capsys):
-    from d3dmm.cli import main
+    from d3dmm.cli.main import main
 
     path = tmp_path / "c.toml"
     path.write_text('[evaluation]\nmethods = ["nope"]\n')
@@ -183,7 +183,7 @@ def test_fit_result_survives_save_load_and_pickle(small_model, tmp_path):
 def test_eos_round_trip(small_model):
     pytest.importorskip("eos")
     from d3dmm.config import Config
-    from training.methods.eos import EosMethod
+    from d3dmm.training.methods.eos import EosMethod
 
     pose = WeakPerspectivePose.from_euler(1.5, yaw=15, pitch=5, roll=-3, tx=320, ty=240)
     lm = np.full((68, 2), np.nan)

@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 
 from d3dmm.config import Config, MffConfig, config_from_dict
-from d3dmm.model import MorphableModel
-from d3dmm.protocol import SampleScorer
-from d3dmm.sample import load_sample
-from training.crossval import report_markdown, slow_subset, summarise
-from training.methods.base import Start, TrainingSet, posed
-from training.methods.mff import CascadeMffMethod, MffMethod
-from training.mff import MultiFeatureFitter, sh_basis
-from training.synth import synthesize
+from d3dmm.core.model import MorphableModel
+from d3dmm.evaluation.protocol import SampleScorer
+from d3dmm.io.sample import load_sample
+from d3dmm.training.crossval import report_markdown, slow_subset, summarise
+from d3dmm.training.methods.base import Start, TrainingSet, posed
+from d3dmm.training.methods.mff import CascadeMffMethod, MffMethod
+from d3dmm.training.mff import MultiFeatureFitter, sh_basis
+from d3dmm.training.synth import synthesize
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +134,7 @@ def test_the_slow_subset_is_fixed_and_ratios_use_the_samples_both_scored(tmp_pat
     assert "mff: scored on a fixed random subset of 20 of the 50 test samples" in report
     assert "| mff | " in report.split("ours against each method")[1]
     # The CED plots draw each method over the samples it scored.
-    from training.plots import ced_plots
+    from d3dmm.training.plots import ced_plots
 
     paths = ced_plots(rows, tmp_path, ["ours", "landmark", "mff"])
     assert [p.name for p in paths] == ["ced_face.png", "ced_facial_component.png"]

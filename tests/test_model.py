@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from d3dmm.builtin import build_builtin_model, builtin_model
-from d3dmm.landmarks import NOSE_TIP
-from d3dmm.model import MorphableModel, default_facial_component
+from d3dmm.io.builtin import build_builtin_model, builtin_model
+from d3dmm.core.landmarks import NOSE_TIP
+from d3dmm.core.model import MorphableModel, default_facial_component
 
 
 def test_basis_orthonormal_and_variances_descending(default_model):

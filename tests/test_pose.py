@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.rotation import euler_to_rotvec, rotvec_to_euler
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.core.rotation import euler_to_rotvec, rotvec_to_euler
 
 
 def test_euler_round_trip():
@@ -42,7 +42,7 @@ def test_bad_pose_values():
 def test_similarity_recovers_a_known_similarity_and_matches_the_closed_form():
     from scipy.spatial.transform import Rotation
 
-    from d3dmm.similarity import similarity
+    from d3dmm.core.similarity import similarity
 
     rng = np.random.default_rng(7)
     source = rng.normal(size=(30, 3)) * [40, 50, 20]

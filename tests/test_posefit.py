@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.posefit import fit_pose
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.fit.posefit import fit_pose
 
 
 def test_recovers_pose_exactly(small_model):

@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.protocol import SampleScorer, depth_error
-from d3dmm.render import MeshRenderer
-from d3dmm.rigid import rigid_icp
-from d3dmm.sample import Sample
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.evaluation.protocol import SampleScorer, depth_error
+from d3dmm.render.renderer import MeshRenderer
+from d3dmm.evaluation.rigid import rigid_icp
+from d3dmm.io.sample import Sample
 
 
 def _sample(model, alpha, holes=True):
@@ -53,7 +53,7 @@ def test_mean_shape_scores_worse_than_truth_and_a_small_face_gains_nothing(small
 
 
 def test_fill_limited_to_the_scored_pixels_is_the_same_there(small_model):
-    from d3dmm.metrics import fitted_depth
+    from d3dmm.evaluation.metrics import fitted_depth
 
     alpha = small_model.sample_alpha(np.random.default_rng(2))
     sample, _ = _sample(small_model, alpha)

@@ -6,11 +6,12 @@ import json
 import numpy as np
 import pytest
 
-from d3dmm.cli import main
-from d3dmm.landmarks import JAW, MIN_LANDMARKS
-from d3dmm.model import MorphableModel
-from d3dmm.model_io import load_model, model_fingerprint, save_model_npz
-from d3dmm.pts import read_pts
+from d3dmm.cli.main import main
+from d3dmm.core.landmarks import JAW, MIN_LANDMARKS
+from d3dmm.core.model import MorphableModel
+from d3dmm.io.model_io import model_fingerprint, save_model_npz
+from d3dmm.io.models import load_model
+from d3dmm.io.pts import read_pts
 from test_crossval import CONFIG
 
 # As the public Surrey and Basel mappings leave out: the jaw contour but the chin, and the

@@ -6,17 +6,17 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from d3dmm.config import Config, RegistrationConfig
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.render import MeshRenderer, vertex_normals
-from d3dmm.sample import load_sample
-from d3dmm.targets import load_target
-from registration.batch import register_dataset
-from registration.fit import fit_model
-from registration.lift import lift_landmarks
-from registration.nicp import NICPSystem
-from registration.register import register
-from training.faces import IdentitySource
-from training.synth import synthesize
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.render.renderer import MeshRenderer, vertex_normals
+from d3dmm.io.sample import load_sample
+from d3dmm.io.targets import load_target
+from d3dmm.registration.batch import register_dataset
+from d3dmm.registration.fit import fit_model
+from d3dmm.registration.lift import lift_landmarks
+from d3dmm.registration.nicp import NICPSystem
+from d3dmm.registration.register import register
+from d3dmm.training.faces import IdentitySource
+from d3dmm.training.synth import synthesize
 
 
 def test_nicp_step_matches_dense_reference():
@@ -229,8 +229,8 @@ def test_missing_manifest_is_a_clear_error(tmp_path):
 
 
 def test_nicp_steps_can_be_watched_and_stopped(small_model):
-    from registration.register import _ScanFit, nicp_steps, start_fit, usable_landmarks
-    from registration.scan import Matching, Scan
+    from d3dmm.registration.register import _ScanFit, nicp_steps, start_fit, usable_landmarks
+    from d3dmm.registration.scan import Matching, Scan
 
     m = small_model
     ppm = 2.0

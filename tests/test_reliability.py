@@ -6,8 +6,8 @@ import shutil
 
 import pytest
 
-from d3dmm.cli import main
-from d3dmm.dataset import Dataset
+from d3dmm.cli.main import main
+from d3dmm.io.dataset import Dataset
 
 CONFIG = ("[model]\nidentities = 20\nspacing_mm = 3.0\n"
           "[data]\nheight = 240\nwidth = 320\npixels_per_mm = 0.9\n"
@@ -117,8 +117,8 @@ def test_manifest_entries_are_confined_to_their_data_set(registered, tmp_path, e
 
 
 def test_a_corrupt_sample_or_target_left_by_a_crash_is_redone_on_resume(registered, tmp_path, capsys):
-    from d3dmm.sample import load_sample
-    from d3dmm.targets import load_target
+    from d3dmm.io.sample import load_sample
+    from d3dmm.io.targets import load_target
 
     root, config = registered
     shutil.copytree(root / "a", tmp_path / "a")
@@ -141,7 +141,7 @@ def test_a_corrupt_sample_or_target_left_by_a_crash_is_redone_on_resume(register
                                            ("fit", "dir"), ("crossval", "dir"), ("evaluate", "dir"),
                                            ("learning-curve", "dir")])
 def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command, kind):
-    from d3dmm.cli import OUTPUT_KINDS
+    from d3dmm.cli.main import OUTPUT_KINDS
 
     assert OUTPUT_KINDS[command] == kind
     args = {"synth": [], "model": [], "register": ["--data", str(tmp_path)], "train": ["--data", str(tmp_path)],
@@ -201,7 +201,7 @@ def test_workers_end_with_their_parent(tmp_path):
 
 
 def test_a_file_that_is_no_zip_is_not_called_a_pickle(tmp_path):
-    from d3dmm.fitter import Fitter
+    from d3dmm.fit.fitter import Fitter
 
     (tmp_path / "f.npz").write_text("hello")
     with pytest.raises(ValueError) as info:
@@ -227,7 +227,7 @@ def test_targets_of_a_data_set_remade_in_place_are_refused(registered, tmp_path,
     b"\x00\x00\x00\x00\x00\x00\x00\x00",  # Pillow: SyntaxError "broken PNG file"
 ])
 def test_corrupt_pngs_the_fuzzer_found_are_errors_naming_the_file(tmp_path, data):
-    from d3dmm.image_io import check_image_file, read_image
+    from d3dmm.io.image_io import check_image_file, read_image
 
     path = tmp_path / "x.png"
     path.write_bytes(data)

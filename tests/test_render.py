@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.render import Light, MeshRenderer
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.render.renderer import Light, MeshRenderer
 
 
 def test_sphere_depth_matches_analytic():

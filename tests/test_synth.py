@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 from d3dmm.config import Config
-from d3dmm.model import MorphableModel
-from d3dmm.model_io import load_model_npz, save_model_npz
-from d3dmm.render import MeshRenderer
-from d3dmm.sample import load_sample
-from training.faces import IdentitySource
-from training.synth import synthesize
+from d3dmm.core.model import MorphableModel
+from d3dmm.io.model_io import load_model_npz, save_model_npz
+from d3dmm.render.renderer import MeshRenderer
+from d3dmm.io.sample import load_sample
+from d3dmm.training.faces import IdentitySource
+from d3dmm.training.synth import synthesize
 
 
 def _config(identities=3, per=2, **data):
@@ -117,7 +117,7 @@ def test_other_model_with_fewer_landmarks(small_model, tmp_path):
 
 
 def test_photometric_augmentation_is_seeded_and_stays_an_image():
-    from training.photometric import augment
+    from d3dmm.training.photometric import augment
 
     gray = np.tile(np.linspace(0, 1, 128, dtype=np.float32), (128, 1))
     a = augment(gray, np.random.default_rng([0, 5]))

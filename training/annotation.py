@@ -4,7 +4,7 @@ An annotator of the iBUG 68-point markup (300-W) clicks what is seen, not where 
 vertex is, and where a 3DMM's landmark vertex and the annotation part is where landmark
 fitting goes wrong ("especially those on the eyebrow, nose and contour", the paper):
 
-- the jaw points on the face's visible outline at this pose (:mod:`d3dmm.contour`), the two
+- the jaw points on the face's visible outline at this pose (:mod:`d3dmm.core.contour`), the two
   halves spaced evenly along it from the ends to the chin, as annotators space them;
 - the brow points on the eyebrow's upper edge, found in the face's own albedo (the darkest
   band along the face's vertical through the landmark), which varies with the person, not
@@ -23,8 +23,8 @@ import weakref
 
 import numpy as np
 
-from d3dmm.contour import CHIN, contour_candidates, outline_vertices
-from d3dmm.landmarks import BROWS, NOSE_BRIDGE, NOSE_TIP, OUTER_EYE_CORNERS
+from d3dmm.core.contour import CHIN, contour_candidates, outline_vertices
+from d3dmm.core.landmarks import BROWS, NOSE_BRIDGE, NOSE_TIP, OUTER_EYE_CORNERS
 
 ANNOTATOR_STREAM = 4
 # How far above (and below) a brow landmark its edge is looked for, mm on the mean shape.

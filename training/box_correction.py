@@ -6,7 +6,7 @@ quarter of its height above the brows). On training renders where a face detecto
 the face, the landmark box is regressed on the detector's box: a shift of the centre in
 units of the box size and a scale per axis (their means: the correction), with the
 spread of what is left. The fitter file stores one correction per face detector
-(``meta["box_corrections"]``), which :meth:`d3dmm.fitter.Fitter.fit_faces` applies when
+(``meta["box_corrections"]``), which :meth:`d3dmm.fit.fitter.Fitter.fit_faces` applies when
 the landmarker is the fitter's own.
 """
 
@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.canonical import landmark_box
-from d3dmm.face_detector import FACE_DETECTORS, make_face_detector
+from d3dmm.fit.canonical import landmark_box
+from d3dmm.fit.face_detector import FACE_DETECTORS, make_face_detector
 
 MIN_MATCHED = 5  # renders with a detected face below which no correction is stored
 SIZE_RANGE = (0.6, 2.0)  # a detection's width over the landmark box's, to count as the face

@@ -8,9 +8,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from tqdm import tqdm
 
-from d3dmm.cascade import Cascade, to_canonical_pose
-from d3dmm.features import make_features
-from d3dmm.regressor import LinearRegressor
+from d3dmm.fit.cascade import Cascade, to_canonical_pose
+from d3dmm.fit.features import make_features
+from d3dmm.fit.regressor import LinearRegressor
 
 from .photometric import augment
 from .regressors import make_learner
@@ -18,7 +18,7 @@ from .ridge import group_split
 
 
 class CascadeTrainer:
-    """Learns a :class:`d3dmm.cascade.Cascade` (scikit-learn estimator shape).
+    """Learns a :class:`d3dmm.fit.cascade.Cascade` (scikit-learn estimator shape).
 
     Each stage is an independent ridge regression from the features at the current
     estimates to the remaining parameter error; after it is learnt it is applied to
@@ -36,17 +36,17 @@ class CascadeTrainer:
     held_out_fraction : float
     seed : int
     size, canonical_scale, cell_px, n_cells
-        The canonical frame and HOG cells (see :class:`d3dmm.cascade.Cascade`).
+        The canonical frame and HOG cells (see :class:`d3dmm.fit.cascade.Cascade`).
     features : str
-        A kind of :data:`d3dmm.features.FEATURES`: HOG (default) or raw intensity patches
+        A kind of :data:`d3dmm.fit.features.FEATURES`: HOG (default) or raw intensity patches
         (``"patches"``) at the projected landmarks.
     updater : str
-        A learner of :data:`training.regressors.LEARNERS`: an independent ridge per stage
+        A learner of :data:`d3dmm.training.regressors.LEARNERS`: an independent ridge per stage
         (``"ridge"``, default), or, for comparison, the first stage's regressor applied at
         every stage (``"fixed"``, the classic Active Appearance Model update); either stops
         when a stage helps held-out faces by less than ``min_improvement``.
     per_parameter : bool
-        Each stage chooses lambda per parameter (see :func:`training.ridge.fit_stage`;
+        Each stage chooses lambda per parameter (see :func:`d3dmm.training.ridge.fit_stage`;
         a parameter keeps the stage's common lambda unless its own lowers its held-out
         error by ``min_improvement``) and updates only the parameters whose held-out
         error it lowers by at least ``min_improvement``; the cascade stops when it lowers
@@ -54,7 +54,7 @@ class CascadeTrainer:
         error falls by less.
     photometric : bool
         Disturb each sample's canonical image as photographs differ from renders
-        (:func:`training.photometric.augment`, seeded per sample).
+        (:func:`d3dmm.training.photometric.augment`, seeded per sample).
     n_jobs : int or None
         Threads that bin the training images' gradients (None: one per CPU the process may run on).
     """

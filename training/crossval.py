@@ -18,14 +18,14 @@ import numpy as np
 from joblib import Parallel, delayed
 from tqdm import tqdm
 
-from d3dmm.canonical import landmark_box
-from d3dmm.dataset import Dataset, guard_settings
-from d3dmm.fileio import save_npz, write_json, write_text
-from d3dmm.model_io import load_model_npz
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.protocol import SampleScorer
-from d3dmm.sample import load_image_and_landmarks, load_sample
-from d3dmm.targets import load_target
+from d3dmm.fit.canonical import landmark_box
+from d3dmm.io.dataset import Dataset, guard_settings
+from d3dmm.io.fileio import save_npz, write_json, write_text
+from d3dmm.io.model_io import load_model_npz
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.evaluation.protocol import SampleScorer
+from d3dmm.io.sample import load_image_and_landmarks, load_sample
+from d3dmm.io.targets import load_target
 
 from .detector import disturb_box
 from .methods.base import Start, TrainingSet, posed
@@ -174,7 +174,7 @@ def score_sample(model, methods, sample, landmarks, target=None, fits_out=None):
     target : ((k,) float mm, WeakPerspectivePose), optional
         The sample's registration target.
     fits_out : dict, optional
-        Receives each method's :class:`d3dmm.result.FitResult` (for figures).
+        Receives each method's :class:`d3dmm.fit.result.FitResult` (for figures).
 
     Returns
     -------
@@ -397,7 +397,7 @@ def crossval(config, out, progress=True):
     dict
         The ``summary`` written to ``results.json``.
     """
-    from registration.batch import register_dataset
+    from d3dmm.registration.batch import register_dataset
 
     from .synth import synthesize
 
@@ -474,7 +474,7 @@ def _run_and_write(model, files, targets, fold_of, fold, config, out, classes, s
 
     if own_process:  # a pool's worker: one thread, ends with its parent
         from d3dmm.orphans import exit_with_parent
-        from d3dmm.render import set_raycast_threads
+        from d3dmm.render.renderer import set_raycast_threads
 
         exit_with_parent()
         set_raycast_threads(1)

@@ -16,9 +16,9 @@ import tempfile
 import time
 from dataclasses import asdict
 
-from d3dmm.builtin import builtin_key, builtin_model, cache_dir
+from d3dmm.io.builtin import builtin_key, builtin_model, cache_dir
 from d3dmm.config import CascadeConfig, Config
-from d3dmm.fitter import FITTER_FORMAT_VERSION, Fitter
+from d3dmm.fit.fitter import FITTER_FORMAT_VERSION, Fitter
 
 IDENTITIES = 150
 SAMPLES_PER_IDENTITY = 2

@@ -13,8 +13,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from d3dmm.landmarks import BROWS, LEFT_EYE, RIGHT_EYE
-from d3dmm.render import interpolate
+from d3dmm.core.landmarks import BROWS, LEFT_EYE, RIGHT_EYE
+from d3dmm.render.renderer import interpolate
 
 # Extra blobs are added until a "hard" sample loses at least this much of its face.
 HARD_MIN_INVALID = 0.30

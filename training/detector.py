@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.canonical import box_frame, check_image, landmark_box
-from d3dmm.detector import LandmarkDetector
-from d3dmm.features import Features
+from d3dmm.fit.canonical import box_frame, check_image, landmark_box
+from d3dmm.fit.detector import LandmarkDetector
+from d3dmm.fit.features import Features
 
 from .regressors import RidgeLearner
 from .ridge import group_split
@@ -23,7 +23,7 @@ def disturb_box(box, rng, scale=0.1, shift=0.1):
 
 
 class DetectorTrainer:
-    """Learns a :class:`d3dmm.detector.LandmarkDetector` (scikit-learn estimator shape).
+    """Learns a :class:`d3dmm.fit.detector.LandmarkDetector` (scikit-learn estimator shape).
 
     Parameters
     ----------

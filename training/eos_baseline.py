@@ -14,14 +14,14 @@ import tempfile
 
 import numpy as np
 
-from d3dmm.contour import CHIN, contour_candidates
-from d3dmm.posefit import fit_pose
+from d3dmm.core.contour import CHIN, contour_candidates
+from d3dmm.fit.posefit import fit_pose
 
 _FLIP = np.array([1.0, -1.0, -1.0])
 
 
 class EosFitter:
-    """eos's ``fit_shape_and_pose`` on a :class:`d3dmm.model.MorphableModel`.
+    """eos's ``fit_shape_and_pose`` on a :class:`d3dmm.core.model.MorphableModel`.
 
     Parameters
     ----------
@@ -110,7 +110,7 @@ def edge_topology(triangles):
 
 def _eos_contour(eos, model):
     """``(edge_topology, contour_landmarks, model_contour)`` for eos's contour fitting, from
-    the model's own topology and outline candidates (:mod:`d3dmm.contour`): eos's "right"
+    the model's own topology and outline candidates (:mod:`d3dmm.core.contour`): eos's "right"
     contour is iBUG 1-8 (the subject's right, the image's left), "left" 10-17."""
     candidates = contour_candidates(model)
     right = [i for i in sorted(candidates) if i < CHIN]

@@ -14,11 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from d3dmm import procedural
-from d3dmm.builtin import identity_rng
-from d3dmm.landmarks import BROWS, EYES, MOUTH, NOSTRILS
-from d3dmm.render import vertex_normals
-from d3dmm.similarity import aligned
+from d3dmm.core import procedural
+from d3dmm.io.builtin import identity_rng
+from d3dmm.core.landmarks import BROWS, EYES, MOUTH, NOSTRILS
+from d3dmm.render.renderer import vertex_normals
+from d3dmm.core.similarity import aligned
 
 IDENTITY_STREAM = 1
 ALBEDO_DETAIL_STREAM = 5

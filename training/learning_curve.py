@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from d3dmm.dataset import Dataset, guard_settings
-from d3dmm.fileio import write_json
-from d3dmm.model_io import load_model_npz
-from d3dmm.targets import load_target
+from d3dmm.io.dataset import Dataset, guard_settings
+from d3dmm.io.fileio import write_json
+from d3dmm.io.model_io import load_model_npz
+from d3dmm.io.targets import load_target
 
 from .crossval import run_fold, summarise
 from .methods.registry import REGIONS, label, ordered, resolve
@@ -57,7 +57,7 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
     list of dict
         Per size: ``identities`` and the per-method ``summary`` (as ``results.json``'s).
     """
-    from registration.batch import register_dataset
+    from d3dmm.registration.batch import register_dataset
 
     from .synth import synthesize
 

@@ -27,11 +27,11 @@ import time
 import cv2
 import numpy as np
 
-from d3dmm.contour import contour_candidates, outline_vertices
-from d3dmm.landmark_fit import projection_jacobian
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.render import MeshRenderer, vertex_normals
-from d3dmm.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.core.contour import contour_candidates, outline_vertices
+from d3dmm.fit.landmark_fit import projection_jacobian
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.render.renderer import MeshRenderer, vertex_normals
+from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 
 SAMPLE_SEED = 7
 

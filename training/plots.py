@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from d3dmm.fileio import NpzReader, atomic_path
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.protocol import SampleScorer
-from d3dmm.sample import load_sample
+from d3dmm.io.fileio import NpzReader, atomic_path
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.evaluation.protocol import SampleScorer
+from d3dmm.io.sample import load_sample
 
 from .methods.base import posed
 from .methods.registry import REGIONS, label, methods_of, ordered
@@ -99,7 +99,7 @@ def sample_figure(model, rows, folds_dir, path, methods=("landmark", "ours"), n=
     rows : list of dict
         Per-sample records with ``sample``, ``fold`` and ``landmarks``.
     folds_dir : path
-        Holds ``foldNN_fits.npz`` (written by :func:`training.crossval.run_fold`).
+        Holds ``foldNN_fits.npz`` (written by :func:`d3dmm.training.crossval.run_fold`).
     path : path
         The PNG to write.
     methods : sequence of str

@@ -1,9 +1,9 @@
 """Learning a cascade stage's regressor: the learners behind ``[cascade] updater``.
 
 A learner's ``learn(x, y, train, held_out, scale)`` returns the stage's run-time
-:class:`d3dmm.regressor.LinearRegressor` and the lambda it chose. ``ridge`` learns an
+:class:`d3dmm.fit.regressor.LinearRegressor` and the lambda it chose. ``ridge`` learns an
 independent ridge regression per stage (dual or primal, lambda chosen on held-out
-identities, per parameter if asked; :func:`training.ridge.fit_stage`). ``fixed`` learns
+identities, per parameter if asked; :func:`d3dmm.training.ridge.fit_stage`). ``fixed`` learns
 the first stage's that way and hands back the same regressor at every later stage (the
 classic Active Appearance Model update, for comparison). Adding a learner is one class
 with ``name``, ``reuses`` and ``learn``, and one entry in ``LEARNERS``.
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.regressor import LinearRegressor
+from d3dmm.fit.regressor import LinearRegressor
 
 from .ridge import fit_stage
 
@@ -26,7 +26,7 @@ class RidgeLearner:
     lambdas : sequence of float
         Ridge weights tried (chosen on the held-out rows).
     per_parameter : bool
-        Choose lambda per output column (see :func:`training.ridge.fit_stage`).
+        Choose lambda per output column (see :func:`d3dmm.training.ridge.fit_stage`).
     tolerance : float
         A column takes its own lambda only where it beats the common one by this fraction.
     seed : int

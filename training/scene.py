@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from d3dmm.render import Light
+from d3dmm.render.renderer import Light
 
 
 def clutter(height, width, rng):

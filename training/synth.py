@@ -1,7 +1,7 @@
 """Synthetic depth/image data sets: ``d3dmm synth``.
 
 A data set directory holds ``manifest.json``, ``model.npz`` (the model the faces
-were drawn for), ``samples/NNNNNN.npz`` (the sample schema of ``d3dmm.sample``) and,
+were drawn for), ``samples/NNNNNN.npz`` (the sample schema of ``d3dmm.io.sample``) and,
 on request, ``previews/NNNNNN.png``. Sample ``i`` shows identity
 ``i // samples_per_identity``; its randomness comes from its own seed, derived from
 (data-set seed, sample index), so the files are byte-identical whatever ``-j`` is,
@@ -19,12 +19,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from d3dmm.config import DataConfig
-from d3dmm.fileio import write_json
-from d3dmm.model_io import cached_model, save_model_npz
+from d3dmm.io.fileio import write_json
+from d3dmm.io.model_io import save_model_npz
+from d3dmm.io.models import cached_model
 from d3dmm.orphans import exit_with_parent
-from d3dmm.pose import WeakPerspectivePose
-from d3dmm.render import MeshRenderer, set_raycast_threads
-from d3dmm.sample import Sample, load_sample, save_sample
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.render.renderer import MeshRenderer, set_raycast_threads
+from d3dmm.io.sample import Sample, load_sample, save_sample
 
 from .annotation import annotate, annotator_offsets
 from .defects import add_depth_noise, defect_flags
@@ -174,7 +175,7 @@ def write_preview(sample, path):
     """A PNG of the image with its landmarks beside the depth (grey, black = invalid)."""
     import cv2
 
-    from d3dmm.fileio import atomic_path
+    from d3dmm.io.fileio import atomic_path
 
     image = sample.image if sample.image.ndim == 3 else np.repeat(sample.image[..., None], 3, axis=2)
     image = np.ascontiguousarray(image[..., ::-1])
@@ -217,7 +218,7 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     from joblib import Parallel, delayed
     from tqdm import tqdm
 
-    from d3dmm.model_io import model_from_config
+    from d3dmm.io.models import model_from_config
 
     out = Path(out)
     data = config.data

@@ -8,13 +8,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from tqdm import tqdm
 
-from d3dmm.canonical import landmark_box
+from d3dmm.fit.canonical import landmark_box
 from d3dmm.config import CascadeConfig
-from d3dmm.dataset import Dataset
-from d3dmm.fitter import Fitter
-from d3dmm.landmark_fit import cascade_start
-from d3dmm.sample import load_image_and_landmarks, load_sample
-from d3dmm.targets import load_target
+from d3dmm.io.dataset import Dataset
+from d3dmm.fit.fitter import Fitter
+from d3dmm.fit.landmark_fit import cascade_start
+from d3dmm.io.sample import load_image_and_landmarks, load_sample
+from d3dmm.io.targets import load_target
 
 from .cascade import CascadeTrainer
 from .detector import DetectorTrainer, disturb_box
@@ -49,8 +49,8 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
         Depth and ground truth are dropped on loading, so thousands fit in memory.
     targets : list of ((k,) float mm, WeakPerspectivePose)
     """
-    from d3dmm.model_io import model_fingerprint
-    from d3dmm.pose import WeakPerspectivePose
+    from d3dmm.io.model_io import model_fingerprint
+    from d3dmm.core.pose import WeakPerspectivePose
 
     data = Dataset(data_dir, targets_dir)
     if targets_dir is not None:
@@ -88,7 +88,7 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
 
 def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift, n_shape, start):
     """Augmented starts: per sample, ``n`` disturbed boxes, detected landmarks, and the
-    cascade's start from them (:func:`d3dmm.landmark_fit.cascade_start`, ``start`` its
+    cascade's start from them (:func:`d3dmm.fit.landmark_fit.cascade_start`, ``start`` its
     ``{"kind", "sigma_mm"}``).
 
     Returns

@@ -3,7 +3,7 @@
 A method is built from a model and the config, learns from training samples with
 :meth:`FittingMethod.fit` (scikit-learn's shape: it returns ``self``, learned state in
 attributes ending in ``_``) and fits one image from a starting estimate with
-:meth:`FittingMethod.fit_image`, which returns a :class:`d3dmm.result.FitResult`.
+:meth:`FittingMethod.fit_image`, which returns a :class:`d3dmm.fit.result.FitResult`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from d3dmm.result import FitResult
+from d3dmm.fit.result import FitResult
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,11 +48,11 @@ class TrainingSet:
     targets : list of ((k,) float mm, WeakPerspectivePose)
         The registration targets (or the synthetic ground truth) of ``images``.
     config : d3dmm.config.Config
-    detector : d3dmm.detector.LandmarkDetector
+    detector : d3dmm.fit.detector.LandmarkDetector
         The landmark detector learned from ``images`` (it gives every method's start).
     detector_report : dict
         Its stage errors and lambdas.
-    selection : list of (d3dmm.protocol.SampleScorer, (68, 2) float)
+    selection : list of (d3dmm.evaluation.protocol.SampleScorer, (68, 2) float)
         Some training samples with the detector's landmarks, for a method that chooses
         its regularisation by the face RMSE it reaches (:func:`choose_by_face_rmse`).
     shared : dict
@@ -110,12 +110,12 @@ class FittingMethod:
         return self
 
     def from_fitter(self, fitter):
-        """Take what a trained :class:`d3dmm.fitter.Fitter` knows, for scoring without a
+        """Take what a trained :class:`d3dmm.fit.fitter.Fitter` knows, for scoring without a
         training set (``d3dmm evaluate``); returns ``self``. The default needs nothing."""
         return self
 
     def fit_image(self, image, start):
-        """Fit one image from a :class:`Start`; returns a :class:`d3dmm.result.FitResult`."""
+        """Fit one image from a :class:`Start`; returns a :class:`d3dmm.fit.result.FitResult`."""
         raise NotImplementedError(f"method {self.name!r}: fit_image is not implemented")
 
     def result(self, alpha, pose, start):

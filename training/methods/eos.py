@@ -8,7 +8,7 @@ INSTALL = "pip install 'd3dmm[evaluation]' (eos-py)"
 
 
 class EosMethod(RegularisedMethod):
-    """eos's ``fit_shape_and_pose`` (:class:`training.eos_baseline.EosFitter`), as many
+    """eos's ``fit_shape_and_pose`` (:class:`d3dmm.training.eos_baseline.EosFitter`), as many
     components as the cascade regresses, with its contour fitting when the data's landmarks
     are ``annotated``; ``lambda_`` is eos's ``lambda_identity``, chosen from
     ``[evaluation] eos_lambdas``."""

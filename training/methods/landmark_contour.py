@@ -2,13 +2,13 @@
 
 The jaw points people annotate lie on the face's visible outline, not on fixed vertices;
 this fit chooses their vertices again on the current shape's outline at the current pose
-at every Gauss-Newton iteration (:mod:`d3dmm.contour`), as eos's contour fitting does.
+at every Gauss-Newton iteration (:mod:`d3dmm.core.contour`), as eos's contour fitting does.
 """
 
 from __future__ import annotations
 
-from d3dmm.contour import contour_candidates
-from d3dmm.landmark_fit import landmark_linear_fit
+from d3dmm.core.contour import contour_candidates
+from d3dmm.fit.landmark_fit import landmark_linear_fit
 
 from .base import RegularisedMethod
 

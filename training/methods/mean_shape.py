@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from d3dmm.landmark_fit import mean_shape_fit
+from d3dmm.fit.landmark_fit import mean_shape_fit
 from .base import FittingMethod
 
 

@@ -1,4 +1,4 @@
-"""``mff`` and ``ours+mff``: analysis-by-synthesis refinement (:mod:`training.mff`).
+"""``mff`` and ``ours+mff``: analysis-by-synthesis refinement (:mod:`d3dmm.training.mff`).
 
 ``mff`` starts from the contour-aware landmark fit, as the Multi-Features Framework starts
 from landmarks; ``ours+mff`` starts from the cascade's result, the classic use of a
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.contour import contour_candidates
-from d3dmm.landmark_fit import landmark_linear_fit, mean_shape_fit
+from d3dmm.core.contour import contour_candidates
+from d3dmm.fit.landmark_fit import landmark_linear_fit, mean_shape_fit
 
 from .base import FittingMethod
 from .ours import CascadeMethod

@@ -6,7 +6,7 @@ from .base import FittingMethod
 
 
 class CascadeMethod(FittingMethod):
-    """Landmark detector and cascade of regressors (:class:`d3dmm.fitter.Fitter`).
+    """Landmark detector and cascade of regressors (:class:`d3dmm.fit.fitter.Fitter`).
 
     ``fit`` trains the cascade from the fold's landmark detector (``fitter_``, with the
     training report in ``report_``); ``fit_image`` runs it from the start's landmarks, or

@@ -1,6 +1,6 @@
 """The fitting methods by name: what ``[evaluation] methods`` chooses from.
 
-Adding a method is one module with a :class:`~training.methods.base.FittingMethod`
+Adding a method is one module with a :class:`~d3dmm.training.methods.base.FittingMethod`
 subclass and one entry in ``REGISTRY``; the evaluation, its report, the CED plots, the
 sample panel and the bootstrap intervals take it from here. The default is every
 registered method that can run here.

@@ -1,0 +1,417 @@
+"""The ``d3dmm`` command line.
+
+Subcommands that generate or learn live in ``training`` and are imported inside
+their handlers, so ``d3dmm`` itself imports neither ``training`` nor ``registration``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from d3dmm._version import __version__
+
+
+def _int_at_least(minimum):
+    """An argparse type: an integer of at least ``minimum`` (argparse names the option in its error)."""
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected at least {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _add_config(p):
+    p.add_argument("--config", metavar="FILE", help="TOML config (every key has a default)")
+
+
+def _add_model(p, default):
+    p.add_argument("--model", metavar="PATH",
+                   help=f"model file (.npz, BFM 2009 .mat, BFM 2017 .h5; default {default}; overrides [model] path)")
+    p.add_argument("--landmarks", metavar="TOML",
+                   help="eos landmark mapping (needed for BFM files; replaces a .npz's landmarks; overrides [model] landmarks)")
+    p.add_argument("--regions", metavar="JSON", help="region file (optional; overrides [model] regions)")
+
+
+def _model(args, config, default=None):
+    """The model of ``--model``/``--landmarks``/``--regions`` and ``[model]``: ``(model, source)``."""
+    from d3dmm.io.models import model_from_config
+
+    return model_from_config(config.model, args.model, args.landmarks, args.regions, default=default)
+
+
+def _cmd_synth(args):
+    from d3dmm.config import load_config
+
+    config = load_config(args.config)
+    data = config.data
+    for key in ("identities", "samples_per_identity", "seed"):
+        value = getattr(args, key)
+        if value is not None:
+            setattr(data, key, value)
+    data.validate("command line")
+    from d3dmm.training.synth import synthesize
+
+    model, source = _model(args, config)
+    manifest = synthesize(config, args.out, n_jobs=args.jobs, previews=args.previews or None, model=model,
+                          model_source=source)
+    summary = {k: manifest[k] for k in ("n_samples", "invalid_fraction_mean", "model_floor_rms_mm", "seconds")}
+    summary["failures"] = len(manifest["failures"])
+    print(json.dumps(summary))
+    return 1 if manifest["failures"] else 0
+
+
+def _cmd_model(args):
+    from d3dmm.config import load_config
+    from d3dmm.io.model_io import save_model_npz
+
+    model, _ = _model(args, load_config(args.config))
+    if args.out:
+        save_model_npz(model, args.out)
+    info = {
+        "n_vertices": model.n_vertices,
+        "n_triangles": int(len(model.triangles)),
+        "n_components": model.n_components,
+        "landmarks_defined": int(len(model.defined_landmarks)),
+        "regions": {k: int(v.sum()) for k, v in sorted(model.regions.items())},
+        "std_mm_first": [round(float(s), 3) for s in model.std[:5]],
+        "metadata": model.metadata,
+    }
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def _cmd_register(args):
+    from d3dmm.config import load_config
+
+    config = load_config(args.config)
+    from d3dmm.registration.batch import register_dataset
+
+    model, source = _model(args, config, default=_dataset_model(args.data))
+    summary = register_dataset(args.data, args.out, model=model, config=config.registration, n_jobs=args.jobs,
+                               scheduler=args.scheduler, model_source=source)
+    print(json.dumps({k: v for k, v in summary.items() if k != "failures"}))
+    for failure in summary["failures"]:
+        print(f"failed: {failure['sample']}: {failure['error']}", file=sys.stderr)
+    return 1 if summary["failed"] else 0
+
+
+def _dataset_model(data_dir):
+    """A data set's own model file (its manifest may name another than ``model.npz``)."""
+    from d3dmm.io.dataset import Dataset
+
+    return Dataset(data_dir).model_path
+
+
+def _cmd_train(args):
+    from d3dmm.config import load_config
+
+    config = load_config(args.config)
+    from d3dmm.training.box_correction import learn_box_corrections
+    from d3dmm.training.train import load_training_set, train_fitter
+
+    model, _ = _model(args, config, default=_dataset_model(args.data))
+    samples, targets = load_training_set(args.data, args.targets, model=model)
+    fitter, report = train_fitter(model, samples, targets, config.cascade)
+    # For photos: how each face detector's box relates to the landmark detector's.
+    fitter.meta["box_corrections"] = learn_box_corrections(samples, seed=config.cascade.seed)
+    fitter.save(args.out)
+    print(json.dumps({"out": args.out, "cascade_stages": len(fitter.cascade.stages),
+                      "cascade_stage_errors": report["cascade_stage_errors"],
+                      "detector_held_out_px": [e["held_out_px"] for e in report["detector_stage_errors"]],
+                      "samples": report["samples"], "augmented_samples": report["augmented_samples"]}))
+    return 0
+
+
+# Exit codes: 1 some item of a batch failed (the others are done), 2 bad input or a file that
+# cannot be read or written (nothing done), 3 no face found in some image (d3dmm fit), 130 interrupted.
+EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NO_FACE, EXIT_INTERRUPTED = 1, 2, 3, 130
+
+
+def _cmd_fit(args):
+    from d3dmm.fit.face_detector import make_face_detector
+    from d3dmm.fit.fitter import Fitter, NoFaceError
+    from d3dmm.io.image_io import check_image_file, read_image
+    from d3dmm.fit.landmarker import make_landmarker
+    from d3dmm.io.pts import write_pts
+
+    box = None
+    if args.box:
+        try:
+            box = tuple(float(v) for v in args.box.split(","))
+        except ValueError:
+            box = ()
+        if len(box) != 4:
+            raise ValueError(f"--box: expected 4 comma-separated numbers X0,Y0,X1,Y1, got {args.box!r}")
+    # Every photo's header first: a bad or huge file is reported before a fitter is loaded or built.
+    failed, images = 0, []
+    for path in dict.fromkeys(args.images):  # the same file given twice is fitted once
+        try:
+            if not str(path).endswith(".npz"):
+                check_image_file(path, args.max_pixels)
+            images.append(path)
+        except ValueError as exc:
+            failed += 1
+            print(f"{path}: error: {exc}", file=sys.stderr)
+    if not images:
+        return EXIT_FAILED
+    if args.fitter:
+        fitter = Fitter.load(args.fitter)
+    else:
+        from d3dmm.training.default_fitter import default_fitter
+
+        fitter = default_fitter()
+    if args.face_detector:
+        fitter.face_detector = make_face_detector(args.face_detector)
+    out = Path(args.out)
+    no_face = 0
+    # A sample file's box is the landmark box the fitter's own detector learned; a photo's
+    # landmarker is the best installed. Each is made once (dlib's loads a 100 MB model).
+    landmarkers = {}
+
+    def landmarker(kind, name):
+        if kind not in landmarkers:
+            landmarkers[kind] = make_landmarker(name, fitter.detector)
+        return landmarkers[kind]
+
+    from d3dmm.io.fileio import output_stems
+
+    for path, rel in zip(images, output_stems(images)):
+        stem = out / rel
+        try:
+            _check_earlier_output(stem, path)
+            image_box = box
+            truth = ""
+            if str(path).endswith(".npz"):
+                # A sample file: its image, and a face box from its landmarks.
+                from d3dmm.fit.canonical import landmark_box
+                from d3dmm.io.sample import load_sample
+
+                sample = load_sample(path)
+                image = sample.image
+                image_box = box or landmark_box(sample.landmarks)
+                fitter.landmarker = landmarker("sample", args.landmarker or "ours")
+                if sample.pose is not None:
+                    from d3dmm.core.pose import WeakPerspectivePose
+
+                    t_yaw, t_pitch, t_roll = WeakPerspectivePose.from_vector(sample.pose).euler
+                    truth = f" (true {t_yaw:.1f} {t_pitch:.1f} {t_roll:.1f})"
+            else:
+                image = read_image(path, args.max_pixels)
+                fitter.landmarker = landmarker("photo", args.landmarker)
+            if image_box is not None:
+                faces = [(None, fitter.fit(image, box=image_box))]
+            else:
+                faces = fitter.fit_faces(image, max_faces=None if args.face is not None else args.max_faces)
+                if args.face is not None:
+                    if args.face >= len(faces):
+                        raise ValueError(f"--face {args.face}: the face detector found {len(faces)} face(s)")
+                    faces = [faces[args.face]]
+            for k, (face, result) in enumerate(faces):
+                name = stem if len(faces) == 1 else stem.with_name(f"{stem.name}_face{k}")
+                info = {"image": str(path), "image_path": os.path.abspath(path),
+                        "landmarker": getattr(fitter.landmarker, "name", "?")}
+                if face is not None:
+                    info.update(box=list(face.box), score=face.score,
+                                face_detector=getattr(fitter.face_detector, "name", "?"))
+                result.save(name, image, info=info)
+                write_pts(name.with_name(name.name + "_detected.pts"), result.initial_landmarks, allow_nan=True)
+                yaw, pitch, roll = result.yaw_pitch_roll
+                which = "" if len(faces) == 1 else f" face {k} (score {face.score:.2f})"
+                print(f"{path}{which}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")
+        except NoFaceError as exc:
+            no_face += 1
+            print(f"{path}: {exc}", file=sys.stderr)
+        except (ValueError, OSError) as exc:  # one bad file must not stop the batch
+            failed += 1
+            print(f"{path}: error: {exc}", file=sys.stderr)
+    return EXIT_FAILED if failed else EXIT_NO_FACE if no_face else 0
+
+
+def _check_earlier_output(stem, path):
+    """Refuse to write over an earlier run's output of another input (a rerun of the same
+    input replaces its own)."""
+    for name in (stem, stem.with_name(f"{stem.name}_face0")):
+        record = name.with_name(name.name + ".json")
+        if record.is_file():
+            try:
+                earlier = json.loads(record.read_text()).get("image_path")
+            except (OSError, ValueError, AttributeError):
+                earlier = None
+            if earlier is not None and earlier != os.path.abspath(path):
+                raise ValueError(f"{record}: the output of {earlier} from an earlier run; use another --out")
+
+
+def _cmd_crossval(args):
+    from d3dmm.config import load_config
+
+    config = load_config(args.config)
+    from d3dmm.training.crossval import crossval
+
+    crossval(config, args.out)
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
+def _cmd_learning_curve(args):
+    from d3dmm.config import load_config
+
+    config = load_config(args.config)
+    try:
+        sizes = [int(v) for v in args.sizes.split(",")]
+    except ValueError:
+        raise ValueError(f"--sizes: expected comma-separated integers, got {args.sizes!r}") from None
+    from d3dmm.training.learning_curve import learning_curve
+
+    points = learning_curve(config, args.out, sizes, test_identities=args.test_identities)
+    for p in points:
+        means = {m: round(v["face"], 3) for m, v in p["summary"].items()}
+        print(json.dumps({"identities": p["identities"], "face_rmse_mm": means}))
+    return 0
+
+
+def _cmd_evaluate(args):
+    from d3dmm.config import load_config
+    from d3dmm.fit.fitter import Fitter
+
+    config = load_config(args.config)
+    from d3dmm.training.crossval import evaluate
+
+    evaluate(Fitter.load(args.fitter), args.data, args.out, config, targets_dir=args.targets)
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="d3dmm", description="Discriminative 3D Morphable Model fitting.")
+    parser.add_argument("--version", action="version", version=f"d3dmm {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="write a synthetic depth/image data set",
+                       description="Write a synthetic data set of depth/image samples with ground truth.")
+    _add_config(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
+    _add_model(p, "the built-in model of [model]")
+    p.add_argument("--identities", type=int, help="number of identities (overrides [data])")
+    p.add_argument("--samples-per-identity", type=int, dest="samples_per_identity", help="samples per identity")
+    p.add_argument("--seed", type=int, help="data set seed")
+    p.add_argument("--previews", action="store_true", help="also write preview PNGs")
+    p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("register", help="register the model onto every scan of a data set (regression targets)",
+                       description="Non-rigid ICP with a 3DMM prior: one target file per sample, resumable.")
+    _add_config(p)
+    p.add_argument("--data", required=True, metavar="DIR", help="data set directory (manifest.json, samples/)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
+    _add_model(p, "the data set's own model.npz")
+    p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
+    p.set_defaults(func=_cmd_register)
+
+    p = sub.add_parser("train", help="train a fitter (landmark detector and cascade)",
+                       description="Train the landmark detector and the discriminative cascade; writes one .npz.")
+    _add_config(p)
+    p.add_argument("--data", required=True, metavar="DIR", help="data set directory")
+    p.add_argument("--targets", metavar="DIR", help="registration output (d3dmm register); default the synthetic ground truth")
+    _add_model(p, "the data set's own model.npz")
+    p.add_argument("--out", required=True, metavar="FITTER.npz")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("fit", help="fit images with a trained fitter",
+                       description="Writes per face: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
+                                   "scale JSON), the fitted landmarks (.pts), the landmarker's (_detected.pts), "
+                                   "_overlay.png and a .json with the pose, box and score; several faces get "
+                                   "STEM_face0..., in score order. Exit 1: a file failed; 3: no face found.")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="image files, or sample .npz files (their landmarks give the box)")
+    p.add_argument("--fitter", metavar="PATH",
+                   help="a fitter from d3dmm train (default: the built-in model's, built on first use in about a "
+                        "minute and cached)")
+    p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: every face the face detector finds)")
+    p.add_argument("--face", type=_int_at_least(0), metavar="N", help="fit only the N-th face found (0: the best-scoring)")
+    p.add_argument("--max-faces", type=_int_at_least(1), dest="max_faces", metavar="K",
+                   help="fit at most K faces, best first")
+    p.add_argument("--face-detector", dest="face_detector", choices=("dlib", "haar"),
+                   help="default dlib's HOG detector when installed (the photos extra), else OpenCV's Haar cascade")
+    p.add_argument("--landmarker", choices=("dlib", "ours"),
+                   help="2D landmarks for photos: default dlib's 68-point predictor when installed, else the "
+                        "fitter's own detector (always for sample .npz files)")
+    p.add_argument("--max-pixels", type=int, dest="max_pixels", default=100_000_000, metavar="N",
+                   help="refuse images declaring more pixels than this, read from the header (default 1e8)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_cmd_fit)
+
+    p = sub.add_parser("crossval", help="identity-disjoint cross-validation against the baselines",
+                       description="Generates and registers the data if needed (reusing what exists), then per fold "
+                                   "trains on the other identities and scores every method; resumable.")
+    _add_config(p)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_cmd_crossval)
+
+    p = sub.add_parser("learning-curve", help="mean RMSE per method against the number of training identities",
+                       description="One sample per identity; a fixed test set; per size, the fitter and the "
+                                   "baselines' lambdas learn from the first N identities only. Resumable; writes "
+                                   "learning_curve.json and learning_curve.png.")
+    _add_config(p)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--sizes", default="100,200,400,800,1600,2400", metavar="N,N,...",
+                   help="training identity counts (default 100,200,400,800,1600,2400)")
+    p.add_argument("--test-identities", type=int, default=100, metavar="N")
+    p.set_defaults(func=_cmd_learning_curve)
+
+    p = sub.add_parser("evaluate", help="score one trained fitter on a data set with the protocol",
+                       description="Depth RMSE per method and region against the scans; results.json and report.md.")
+    _add_config(p)
+    p.add_argument("--fitter", required=True, metavar="FITTER.npz")
+    p.add_argument("--data", required=True, metavar="DIR")
+    p.add_argument("--targets", metavar="DIR", help="registration output, to score the targets too")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("model", help="describe or export a morphable model",
+                       description="Build or load a model, print its summary, optionally save it as .npz.")
+    _add_config(p)
+    _add_model(p, "the built-in model of [model]")
+    p.add_argument("--out", metavar="FILE.npz", help="write the model in the d3dmm .npz format")
+    p.set_defaults(func=_cmd_model)
+    return parser
+
+
+# What each command's --out is.
+OUTPUT_KINDS = {"synth": "dir", "model": "file", "register": "dir", "train": "file", "fit": "dir",
+                "crossval": "dir", "learning-curve": "dir", "evaluate": "dir"}
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if getattr(args, "out", None) and args.command in OUTPUT_KINDS:
+            from d3dmm.io.fileio import check_writable
+
+            check_writable(args.out, OUTPUT_KINDS[args.command])  # before any long work
+        return args.func(args)
+    except (ValueError, OSError) as exc:
+        if args.debug:
+            raise
+        # A file-system error names its file: "OUT: Is a directory", say, not a traceback.
+        message = exc if isinstance(exc, ValueError) else f"{exc.filename or ''}: {exc.strerror or exc}"
+        print(f"d3dmm {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"d3dmm {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
