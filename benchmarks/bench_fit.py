@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from d3dmm.io.builtin import builtin_model
 from d3dmm.fit.canonical import landmark_box
-from d3dmm.config import CascadeConfig, Config
+from d3dmm.training.config import CascadeConfig, Config
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.io.sample import load_sample
 from d3dmm.render.renderer import set_raycast_threads

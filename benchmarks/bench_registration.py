@@ -21,7 +21,8 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from d3dmm.io.builtin import builtin_model
-from d3dmm.config import Config, RegistrationConfig
+from d3dmm.registration.config import RegistrationConfig
+from d3dmm.training.config import Config
 from d3dmm.evaluation.metrics import fitted_depth, outline_band, region_masks, rmse
 from d3dmm.render.renderer import set_raycast_threads
 from d3dmm.io.sample import load_sample

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from d3dmm.io.builtin import builtin_model
-from d3dmm.config import Config
+from d3dmm.training.config import Config
 from d3dmm.training.synth import synthesize
 
 

@@ -15,18 +15,17 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from d3dmm.config import RegistrationConfig
 from d3dmm.core.landmarks import SLIDING
 from d3dmm.io.dataset import Dataset, guard_settings, manifest_fingerprint, read_settings, target_path
 from d3dmm.io.fileio import NpzReader, write_json
 from d3dmm.io.model_io import model_fingerprint, save_model_npz
 from d3dmm.io.models import cached_model, load_model
-from d3dmm.orphans import exit_with_parent
 from d3dmm.io.sample import load_sample
 from d3dmm.io.targets import Target, load_target, save_target
+from d3dmm.workers import worker_task
 
+from .config import RegistrationConfig
 from .register import register
 
 def register_one(model_path, sample_path, out_path, config_dict, single_thread=False, annotated=False):
@@ -38,10 +37,8 @@ def register_one(model_path, sample_path, out_path, config_dict, single_thread=F
     are left out, and the others weigh ``annotated_landmark_weight`` in the 3DMM fits.
     """
     start = time.perf_counter()
-    if single_thread:  # in a pool's worker process
-        exit_with_parent()
     try:
-        with threadpool_limits(limits=1) if single_thread else nullcontext():
+        with worker_task(single_thread):  # single_thread: in a pool's worker process
             model = cached_model(model_path)
             sample = load_sample(sample_path)
             landmarks = np.array(sample.landmarks, dtype=float)

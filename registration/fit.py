@@ -1,9 +1,9 @@
 """Fitting the morphable model to 3D points: similarity pose plus prior-regularised shape.
 
 Minimises ``sum_i w_i |s R (mean_i + B_i alpha) + t - y_i|^2 + lam |alpha / sigma|^2`` by
-alternating the similarity (Umeyama, closed form) and the shape (a ridge system in
-the model frame). ``lam`` is the variance of the points' noise in mm^2, so the shape
-estimate is the MAP one under the model's Gaussian prior.
+Gauss-Newton on shape and similarity together (:mod:`d3dmm.optim.gauss_newton`), from the
+mean shape's Umeyama similarity. ``lam`` is the variance of the points' noise in mm^2, so
+the shape estimate is the MAP one under the model's Gaussian prior.
 """
 
 from __future__ import annotations
@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.core.rotation import matrix_to_rotvec
 from d3dmm.core.similarity import similarity
+from d3dmm.optim.gauss_newton import GaussianPrior, NormalEquations, RotationBlock, State, solve
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,7 +140,19 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
         alpha[:m] = init.alpha[:m]
     s, rot, t = similarity(mean + (basis @ alpha).reshape(-1, 3), targets, w, allow_scale)
     n_pose = 7 if allow_scale else 6
-    for _ in range(iterations):
+
+    # Step: (alpha, omega, tau[, sigma]), the model-frame increment x <- exp(sigma) exp([omega]) x + tau.
+    # State.x: alpha, 0 in omega's slots, the camera-frame translation in tau's and the scale in sigma's
+    # (without scale, s stays the rigid similarity's 1).
+    rotation = RotationBlock(k, side="right")
+
+    def placement(state):
+        """``(s, R, t)`` of ``state``."""
+        return state.x[k + 6] if allow_scale else 1.0, state.rotation, state.x[k + 3 : k + 6]
+
+    def normal_equations(state):
+        alpha = state.x[:k]
+        s, rot, t = placement(state)
         x = mean + (basis @ alpha).reshape(-1, 3)
         local = ((targets - t) @ rot) / s  # targets in the model frame
         r = (local - x).reshape(-1)
@@ -154,6 +167,7 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
             h[:k, k:] = basis.T @ wp
             h[k:, k:] = pose_j.T @ wp
             g = np.concatenate([basis.T @ (w3 * r), wp.T @ r])
+            cost = r @ (w3 * r)
         else:
             # Metric per point: w (n n^T + eps I); its normal part as one extra row per point.
             n_local = normals @ rot
@@ -167,16 +181,25 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
             h[k:, k:] = eps * (pose_j.T @ wp) + npj.T @ (npj * w[:, None])
             g = np.concatenate([eps * (basis.T @ (w3 * r)) + nb.T @ (w * rn),
                                 eps * (wp.T @ r) + npj.T @ (w * rn)])
+            cost = eps * (r @ (w3 * r)) + rn @ (w * rn)
         h[k:, :k] = h[:k, k:].T
+        return NormalEquations(h, g, cost)
+
+    def prior_precision(state):
         # The data term is in model mm; dividing the prior by s^2 keeps lam in camera mm^2.
-        h[:k, :k] += np.diag(prior / s**2)
-        g[:k] -= prior / s**2 * alpha
-        step = np.linalg.solve(h, g)
-        alpha = alpha + step[:k]
-        omega, tau = step[k : k + 3], step[k + 3 : k + 6]
-        sigma = step[k + 6] if allow_scale else 0.0
-        # x_new = exp(sigma) (I + [omega]x) x + tau in the model frame, mapped back to the camera.
-        t = t + s * rot @ tau
-        rot = rot @ rotvec_to_matrix(omega)
-        s = s * np.exp(sigma)
-    return ModelFit(alpha=alpha, scale=float(s), rotation=rot, translation=t)
+        return np.concatenate([prior / placement(state)[0] ** 2, np.zeros(n_pose)])
+
+    def move(state, step):
+        # The model-frame increment mapped back to the camera: the rotation composed on the right.
+        s, rot, t = placement(state)
+        x = state.x.copy()
+        x[:k] = x[:k] + step[:k]
+        x[k + 3 : k + 6] = t + s * rot @ step[k + 3 : k + 6]
+        if allow_scale:
+            x[k + 6] = s * np.exp(step[k + 6])
+        return State(x, rotation.compose(rot, step))
+
+    start = State(np.concatenate([alpha, np.zeros(3), t, [s] if allow_scale else []]), rot)
+    fit = solve(normal_equations, start, iterations=iterations, prior=GaussianPrior(prior_precision), update=move)
+    s, rot, t = placement(fit)
+    return ModelFit(alpha=fit.x[:k].copy(), scale=float(s), rotation=rot, translation=t.copy())

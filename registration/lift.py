@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.core.landmarks import N_LANDMARKS
+from d3dmm.core.landmarks import N_LANDMARKS, check_landmarks
 
 
 def lift_landmarks(points, landmarks, window=1, min_valid=5, spike_mm=5.0):
@@ -25,9 +25,7 @@ def lift_landmarks(points, landmarks, window=1, min_valid=5, spike_mm=5.0):
     -------
     (68, 3) float, millimetres; NaN for dropped landmarks
     """
-    landmarks = np.asarray(landmarks, dtype=float)
-    if landmarks.shape != (N_LANDMARKS, 2):
-        raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
+    landmarks = check_landmarks(landmarks)
     h, w = points.shape[:2]
     out = np.full((N_LANDMARKS, 3), np.nan)
     for k, (x, y) in enumerate(landmarks):

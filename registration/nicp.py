@@ -26,13 +26,7 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
-
-def mesh_edges(triangles):
-    """Unique undirected edges ``(e, 2)`` of a triangle mesh."""
-    t = np.asarray(triangles)
-    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-    e.sort(axis=1)
-    return np.unique(e, axis=0)
+from d3dmm.core.mesh import mesh_edges
 
 
 class _Pattern:

@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from d3dmm.config import RegistrationConfig
-from d3dmm.render.renderer import vertex_normals
+from d3dmm.core.landmarks import check_landmarks
+from d3dmm.core.mesh import vertex_normals
 
+from .config import RegistrationConfig
 from .fit import ModelFit, fit_model
 from .lift import lift_landmarks
 from .nicp import NICPSystem, reference_factor
@@ -99,11 +100,7 @@ def check_scan_units(points, model):
 
 def usable_landmarks(model, points, landmarks):
     """Landmarks the model defines and the scan has a depth for: ``(ids, targets)``."""
-    landmarks = np.asarray(landmarks, dtype=float)
-    if landmarks.shape != (68, 2):
-        raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
-    if np.isinf(landmarks).any():
-        raise ValueError("landmarks: infinite values")
+    landmarks = check_landmarks(landmarks, infinite="infinite values")
     lifted = lift_landmarks(points, landmarks)
     keep = np.isfinite(lifted[:, 0]) & (model.landmark_ids >= 0)
     if keep.sum() < MIN_LANDMARKS:

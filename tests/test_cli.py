@@ -79,8 +79,27 @@ def test_train_and_fit_commands(tmp_path, capsys):
                       "[cascade]\nstages = 2\naugmentations = 2\ndetector_stages = 2\ndetector_perturbations = 2\n")
     assert main(["synth", "--config", str(config), "--out", str(tmp_path / "ds"), "--identities", "12",
                  "--samples-per-identity", "2"]) == 0
-    assert main(["train", "--config", str(config), "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "f.npz")]) == 0
     capsys.readouterr()
+    assert main(["train", "--config", str(config), "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "f.npz")]) == 0
+    # One line for people; the full report beside the fitter, and on stdout with --json.
+    line = capsys.readouterr().out
+    report = json.loads((tmp_path / "f.json").read_text())
+    errors = report["cascade_stage_errors"]
+    assert line == (f"wrote {tmp_path / 'f.npz'}: {report['cascade_stages']} of at most 2 cascade stages kept, "
+                    f"held-out error {errors[-1]['held_out']:.3f} (start {errors[0]['held_out']:.3f}), "
+                    f"{report['seconds']:.0f} s; report {tmp_path / 'f.json'}\n")
+    assert len(errors) == report["cascade_stages"] + 1 and report["samples"] == 24
+    from d3dmm.fit.fitter import Fitter
+
+    lambdas = Fitter.load(tmp_path / "f.npz").meta.lambdas
+    for name in ("landmark", "landmark_contour"):
+        chosen = report["baseline_lambdas"][name]
+        assert lambdas[name] == chosen["lambda"] == chosen["grid"][int(np.argmin(chosen["face_rmse_mm"]))]
+    assert main(["train", "--config", str(config), "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "g.npz"),
+                 "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads((tmp_path / "g.json").read_text())
+    assert printed["cascade_stage_errors"] == errors  # the same data and seeds: the same fitter
     s = load_sample(tmp_path / "ds" / "samples" / "000000.npz")
     cv2.imwrite(str(tmp_path / "face.png"), cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR))
     box = ",".join(str(v) for v in landmark_box(s.landmarks))

@@ -4,7 +4,7 @@ eyebrow's upper edge, the nose bridge on the ridge as seen, and the annotator's 
 import numpy as np
 import pytest
 
-from d3dmm.config import Config
+from d3dmm.training.config import Config
 from d3dmm.core.contour import CONTOUR, contour_candidates, outline_vertices
 from d3dmm.fit.landmark_fit import landmark_linear_fit
 from d3dmm.core.pose import WeakPerspectivePose
@@ -91,7 +91,7 @@ def test_the_contour_aware_fit_follows_the_outline(conventions, small_model):
 
 
 def test_the_landmark_convention_is_checked():
-    from d3dmm.config import DataConfig
+    from d3dmm.training.config import DataConfig
 
     with pytest.raises(ValueError, match=r"\[data\] landmarks: expected one of vertices, annotated, got 'drawn'"):
         DataConfig(landmarks="drawn").validate("[data]")

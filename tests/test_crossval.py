@@ -1,9 +1,10 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from d3dmm.config import load_config
+from d3dmm.training.config import load_config
 from d3dmm.io.model_io import load_model_npz
 from d3dmm.training.crossval import crossval, evaluate, identity_folds
 from d3dmm.training.train import load_training_set, train_fitter
@@ -91,9 +92,14 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     samples, targets = load_training_set(out / "data", out / "targets", progress=False)
     model = load_model_npz(out / "data" / "model.npz")
     fitter, _ = train_fitter(model, samples, targets, config.cascade, progress=False)
+    # The baselines take the lambdas the fitter's metadata records (d3dmm train writes them),
+    # else the middle of their grid.
+    fitter.meta = replace(fitter.meta, lambdas={"landmark": 64.0})
     result = evaluate(fitter, out / "data", tmp_path / "eval", config, targets_dir=out / "targets")
     scored = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert scored["n_samples"] == 18 and result["targets"]["face"] < result["landmark"]["face"]
+    grid = config.evaluation.landmark_lambdas
+    assert scored["landmark_lambda"] == 64.0 != grid[len(grid) // 2] == scored["landmark_contour_lambda"]
     assert (tmp_path / "eval" / "report.md").read_text().startswith("# Evaluation of one fitter: 18 samples")
 
 

@@ -1,12 +1,14 @@
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from d3dmm.fit.canonical import landmark_box
-from d3dmm.config import CascadeConfig, Config
+from d3dmm.training.config import CascadeConfig, Config
 from d3dmm.fit.fitter import Fitter
+from d3dmm.fit.fitter_meta import BoxCorrection, CascadeStart, FitterMeta
 import d3dmm
 from d3dmm.io.sample import load_sample
 from d3dmm.training.detector import disturb_box
@@ -73,7 +75,7 @@ def test_fit_improves_on_the_detector(trained):
 
 
 def test_save_load_round_trip(trained, tmp_path):
-    fitter, _, test = trained
+    fitter, report, test = trained
     fitter.save(tmp_path / "f.npz")
     again = d3dmm.Fitter.load(tmp_path / "f.npz")
     s = load_sample(test / "samples" / "000000.npz")
@@ -82,8 +84,8 @@ def test_save_load_round_trip(trained, tmp_path):
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-4)
     np.testing.assert_allclose(a.pose.full_vector, b.pose.full_vector, atol=1e-6)
     # The cascade's held-out error per parameter travels with it (ours+mff's prior reads it).
-    kept = again.meta["training"]["cascade_stage_errors"][-1]["held_out_rms"]
-    assert kept == fitter.meta["training"]["cascade_stage_errors"][-1]["held_out_rms"]
+    kept = again.meta.held_out_rms()
+    assert kept == fitter.meta.held_out_rms() == tuple(report["cascade_stage_errors"][-1]["held_out_rms"])
     assert len(kept) == again.cascade.n_shape + 6 and all(v > 0 for v in kept)
     with np.load(tmp_path / "f.npz", allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
@@ -93,10 +95,11 @@ def test_save_load_round_trip(trained, tmp_path):
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(ValueError, match="fitter format version 99"):
         Fitter.load(tmp_path / "bad.npz")
-    meta["format_version"], meta["cascade"]["features"]["kind"] = 2, "sift"
+    meta["format_version"], meta["cascade"]["features"]["kind"] = 3, "sift"
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez(tmp_path / "kind.npz", **arrays)
-    with pytest.raises(ValueError, match=r"kind\.npz: meta cascade.features: unknown feature kind 'sift' \(known: hog, patches\)"):
+    with pytest.raises(ValueError, match=r"kind\.npz: meta field 'cascade.features': unknown feature kind 'sift' "
+                                         r"\(known: hog, patches\)"):
         Fitter.load(tmp_path / "kind.npz")
     meta["cascade"]["features"]["kind"] = "hog"
     arrays["meta"] = np.array(json.dumps(meta))
@@ -198,7 +201,8 @@ def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
     again = df.default_fitter(progress=False)
     assert path.stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(first.cascade.stages[0].w, again.cascade.stages[0].w)
-    assert again.meta["default_fitter"]["targets"] == "synthetic ground truth"
+    assert again.meta.default_fitter.targets == "synthetic ground truth"
+    assert again.meta.start == CascadeStart("landmark_fit", 2.0) and again.meta.lambdas == {}
 
 
 def test_patch_cells_are_mean_grey_levels():
@@ -375,8 +379,8 @@ def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch
     np.testing.assert_allclose(corrected_box(detector.detect(s.image)[0].box, learned), landmark_box(s.landmarks),
                                atol=1e-6)
     # The fitter applies it for its own landmark detector.
-    own = Fitter(fitter.model, fitter.detector, fitter.cascade, {"box_corrections": {"high": learned}},
-                 face_detector=detector)
+    own = Fitter(fitter.model, fitter.detector, fitter.cascade,
+                 FitterMeta(box_corrections={"high": BoxCorrection.from_dict(learned)}), face_detector=detector)
     np.testing.assert_allclose(own.fit_faces(s.image)[0][1].alpha, own.fit(s.image, box=landmark_box(s.landmarks)).alpha)
 
 
@@ -385,7 +389,7 @@ def test_cascade_starts_from_the_landmark_fit_it_was_trained_with(trained, tmp_p
     from d3dmm.fit.landmark_fit import cascade_start, landmark_linear_fit, mean_shape_fit
 
     fitter, _, test = trained
-    assert fitter.start == {"kind": "landmark_contour_fit", "sigma_mm": 6.0}
+    assert fitter.start == CascadeStart("landmark_contour_fit", 6.0)
     s = load_sample(test / "samples" / "000000.npz")
     r = fitter.fit(s.image, landmarks=s.landmarks)
     k = fitter.cascade.n_shape
@@ -397,13 +401,12 @@ def test_cascade_starts_from_the_landmark_fit_it_was_trained_with(trained, tmp_p
     np.testing.assert_allclose(r.history_alpha[0, :k], alpha[:k], rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(r.history_pose[0][:6], pose.vector, rtol=1e-5, atol=1e-4)
     assert np.abs(alpha[:k]).max() > 0.1
-    # A fitter file that does not record its start was trained from the mean shape.
-    fitter.meta.pop("start")
-    fitter.save(tmp_path / "old.npz")
-    old = Fitter.load(tmp_path / "old.npz")
-    assert old.start["kind"] == "mean_shape"
-    np.testing.assert_array_equal(old.fit(s.image, landmarks=s.landmarks).history_alpha[0], 0.0)
-    fitter.meta["start"] = {"kind": "landmark_contour_fit", "sigma_mm": 6.0}
+    # A fitter without a start of its own starts from the mean shape.
+    bare = Fitter(fitter.model, fitter.detector, fitter.cascade, replace(fitter.meta, start=CascadeStart()))
+    bare.save(tmp_path / "bare.npz")
+    bare = Fitter.load(tmp_path / "bare.npz")
+    assert bare.start.kind == "mean_shape"
+    np.testing.assert_array_equal(bare.fit(s.image, landmarks=s.landmarks).history_alpha[0], 0.0)
     with pytest.raises(ValueError, match="cascade start: expected one of landmark_fit, landmark_contour_fit, mean_shape, got 'middle'"):
         cascade_start(fitter.model, s.landmarks, k, "middle")
 
@@ -439,3 +442,78 @@ def test_a_batch_names_its_outputs_uniquely_and_keeps_earlier_runs(trained, tmp_
             in capsys.readouterr().err)
     assert json.loads((tmp_path / "one" / "000000.json").read_text())["image_path"] == x
     assert [p.as_posix() for p in output_stems(["p/a.jpg", "p/a.png", "q/b.jpg"])] == ["p/a_jpg", "p/a_png", "b"]
+
+
+def _meta_of(path):
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    return arrays, json.loads(str(arrays["meta"]))
+
+
+def test_the_typed_metadata_round_trips_and_version_2_files_still_load(trained, tmp_path):
+    from d3dmm.fit.fitter_meta import DefaultFitterRecipe
+
+    fitter, report, test = trained
+    meta = replace(fitter.meta, box_corrections={"haar": BoxCorrection((0.0, 0.2), (0.8, 0.8), (0.01,) * 4, 40, 50)},
+                   lambdas={"landmark": 64.0, "landmark_contour": 1024.0},
+                   default_fitter=DefaultFitterRecipe(6, 2, 0, "synthetic ground truth"))
+    Fitter(fitter.model, fitter.detector, fitter.cascade, meta).save(tmp_path / "f.npz")
+    again = Fitter.load(tmp_path / "f.npz")
+    assert again.meta == meta
+    assert again.meta.training.cascade_stage_errors[-1].held_out_rms == \
+        tuple(report["cascade_stage_errors"][-1]["held_out_rms"])
+    assert again.meta.config["start"] == "landmark_contour_fit" and again.start == CascadeStart("landmark_contour_fit", 6.0)
+    # A version 2 file (the same meta without lambdas; start and the rest optional) loads with the defaults.
+    arrays, raw = _meta_of(tmp_path / "f.npz")
+    raw["format_version"] = 2
+    for key in ("lambdas", "start", "default_fitter"):
+        del raw[key]
+    arrays["meta"] = np.array(json.dumps(raw))
+    np.savez(tmp_path / "v2.npz", **arrays)
+    old = Fitter.load(tmp_path / "v2.npz")
+    assert old.meta == replace(meta, lambdas={}, start=CascadeStart(), default_fitter=None)
+    assert old.start.kind == "mean_shape"
+    s = load_sample(test / "samples" / "000000.npz")
+    np.testing.assert_array_equal(old.fit(s.image, landmarks=s.landmarks).history_alpha[0], 0.0)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m["start"].update(kind="middle"),
+     "meta field 'start.kind': expected one of landmark_fit, landmark_contour_fit, mean_shape, got 'middle'"),
+    (lambda m: m["start"].update(sigma_mm=0),
+     "meta field 'start.sigma_mm': expected a value > 0 for the start 'landmark_contour_fit', got 0.0"),
+    (lambda m: m["lambdas"].update(landmark=-1),
+     "meta field 'lambdas.landmark': expected a number > 0, got -1.0"),
+    (lambda m: m["training"]["cascade_stage_errors"][1].update(held_out_rms="small"),
+     "meta field 'training.cascade_stage_errors[1].held_out_rms': expected a list, got 'small'"),
+    (lambda m: m["box_corrections"]["haar"].update(scale=[1.0]),
+     "meta field 'box_corrections.haar.scale': expected 2 numbers, got 1"),
+    (lambda m: m.pop("lambdas"), "meta field 'lambdas': missing"),
+    (lambda m: m.update(landmark_lambda=64.0), "meta field 'landmark_lambda': unknown field"),
+    (lambda m: m["detector"].update(size="96"), "meta field 'detector.size': expected an integer >= 1, got '96'"),
+])
+def test_a_fitter_file_whose_metadata_does_not_parse_is_refused_naming_the_field(trained, tmp_path, edit, message):
+    fitter, _, _ = trained
+    meta = replace(fitter.meta, box_corrections={"haar": BoxCorrection((0.0, 0.2), (0.8, 0.8), (0.01,) * 4, 40, 50)},
+                   lambdas={"landmark": 64.0})
+    Fitter(fitter.model, fitter.detector, fitter.cascade, meta).save(tmp_path / "f.npz")
+    arrays, raw = _meta_of(tmp_path / "f.npz")
+    edit(raw)
+    arrays["meta"] = np.array(json.dumps(raw))
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(ValueError) as info:
+        Fitter.load(tmp_path / "bad.npz")
+    assert str(info.value) == f"{tmp_path / 'bad.npz'}: {message}"
+
+
+def test_fit_from_landmarks_and_from_box_are_fit_with_either(trained):
+    fitter, _, test = trained
+    s = load_sample(test / "samples" / "000001.npz")
+    box = landmark_box(s.landmarks)
+    a, b = fitter.fit_from_landmarks(s.image, s.landmarks), fitter.fit(s.image, landmarks=s.landmarks)
+    np.testing.assert_array_equal(a.alpha, b.alpha)
+    np.testing.assert_array_equal(a.pose.full_vector, b.pose.full_vector)
+    c, d = fitter.fit_from_box(s.image, box), fitter.fit(s.image, box=box)
+    np.testing.assert_array_equal(c.alpha, d.alpha)
+    np.testing.assert_array_equal(c.initial_landmarks, d.initial_landmarks)
+    assert not np.array_equal(a.alpha, c.alpha)  # two starts: the true landmarks, the detector's

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from d3dmm.config import load_config
+from d3dmm.training.config import load_config
 from d3dmm.io.frgc import read_abs, read_frgc_sample, write_abs
 from d3dmm.io.model_io import load_bfm2009, load_bfm2017, load_model_npz, read_landmark_mapping, save_model_npz
 from d3dmm.io.models import load_model

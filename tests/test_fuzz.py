@@ -150,7 +150,7 @@ def _fields(path):
 # -- reference files ---------------------------------------------------------------
 @pytest.fixture(scope="module")
 def files(small_model, tmp_path_factory):
-    from d3dmm.config import Config
+    from d3dmm.training.config import Config
     from d3dmm.io.frgc import write_abs
     from d3dmm.io.model_io import save_model_npz
     from d3dmm.core.pose import WeakPerspectivePose
@@ -271,7 +271,7 @@ def _toml_value(v):
 @st.composite
 def config_texts(draw):
     """Known sections and keys with random values, and some unknown ones."""
-    from d3dmm.config import Config
+    from d3dmm.training.config import Config
 
     sections = Config().to_dict()
     lines = []
@@ -285,7 +285,7 @@ def config_texts(draw):
 
 
 def test_toml_configs():
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
 
     valid = b"[data]\nidentities = 4\nyaw_deg = 20.0\n[cascade]\nlambdas = [1.0, 10.0]\n"
 

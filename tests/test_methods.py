@@ -7,7 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
-from d3dmm.config import load_config
+from d3dmm.training.config import load_config
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.fit.result import FitResult
 from d3dmm.fit.landmark_fit import mean_shape_fit
@@ -182,7 +182,7 @@ def test_fit_result_survives_save_load_and_pickle(small_model, tmp_path):
 
 def test_eos_round_trip(small_model):
     pytest.importorskip("eos")
-    from d3dmm.config import Config
+    from d3dmm.training.config import Config
     from d3dmm.training.methods.eos import EosMethod
 
     pose = WeakPerspectivePose.from_euler(1.5, yaw=15, pitch=5, roll=-3, tx=320, ty=240)
@@ -199,3 +199,35 @@ def test_eos_round_trip(small_model):
     assert np.abs(fit.alpha / small_model.std).max() < 0.5
     assert np.abs(np.subtract(fit.pose.euler, pose.euler)).max() < 3.0
     assert np.nanmean(np.linalg.norm(fit.landmarks - lm, axis=1)) < 2.0
+
+
+def test_evaluate_scores_the_baselines_with_the_lambdas_the_fitter_records(small_model):
+    from d3dmm.fit.fitter_meta import FitterMeta
+    from d3dmm.fit.landmark_fit import landmark_linear_fit
+    from d3dmm.training.config import Config
+    from d3dmm.training.methods.landmark import LandmarkMethod
+    from d3dmm.training.methods.landmark_contour import LandmarkContourMethod
+
+    class Trained:  # what from_fitter reads of a fitter: the metadata d3dmm train writes
+        meta = FitterMeta(lambdas={"landmark": 64.0, "landmark_contour": 1024.0})
+
+    class Untrained:
+        meta = FitterMeta()
+
+    config = Config()
+    grid = config.evaluation.landmark_lambdas
+    assert grid[len(grid) // 2] == 256.0  # the middle of the grid, the fallback
+    method = LandmarkMethod(small_model, config).from_fitter(Trained)
+    assert method.lambda_ == 64.0 and method.lambda_scores_ is None
+    assert LandmarkContourMethod(small_model, config).from_fitter(Trained).lambda_ == 1024.0
+    assert LandmarkMethod(small_model, config).from_fitter(Untrained).lambda_ == 256.0
+    # Its fits use that lambda.
+    pose = WeakPerspectivePose.from_euler(1.5, yaw=15, pitch=5, roll=-3, tx=320, ty=240)
+    landmarks = np.full((68, 2), np.nan)
+    ids = small_model.defined_landmarks
+    alpha = np.zeros(small_model.n_components)
+    alpha[:10] = np.random.default_rng(1).normal(size=10) * small_model.std[:10]
+    landmarks[ids] = pose.project(small_model.instance(alpha)[small_model.landmark_ids[ids]])
+    fit = method.fit_image(np.zeros((480, 640), np.uint8), Start(landmarks))
+    np.testing.assert_allclose(fit.alpha, landmark_linear_fit(small_model, landmarks, lam=64.0)[0])
+    assert not np.allclose(fit.alpha, landmark_linear_fit(small_model, landmarks, lam=256.0)[0])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from d3dmm.config import Config, MffConfig, config_from_dict
+from d3dmm.training.config import Config, MffConfig, config_from_dict
 from d3dmm.core.model import MorphableModel
 from d3dmm.evaluation.protocol import SampleScorer
 from d3dmm.io.sample import load_sample
@@ -78,11 +78,15 @@ def test_a_start_trusted_by_its_error_holds_its_shape(samples, small_model):
 
 
 def test_ours_mff_trusts_the_cascade_as_far_as_its_held_out_error(small_model):
+    from d3dmm.fit.fitter_meta import CascadeStageErrors, FitterMeta, TrainingReport
+
     class Fitter:
         class cascade:
             n_shape = 3
-        meta = {"training": {"cascade_stage_errors": [{"held_out_rms": [2.0, 2.0, 2.0, 9.0]},
-                                                      {"held_out_rms": [0.5, 1.5, 0.25, 7.0]}]}}
+        meta = FitterMeta(training=TrainingReport(
+            cascade_stage_errors=tuple(CascadeStageErrors(1.0, 1.0, (1.0,) * 4, rms)
+                                       for rms in ((2.0, 2.0, 2.0, 9.0), (0.5, 1.5, 0.25, 7.0))),
+            cascade_lambdas=(1.0,)))
 
     class Trained:
         name = "ours"

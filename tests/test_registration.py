@@ -5,9 +5,11 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from d3dmm.config import Config, RegistrationConfig
+from d3dmm.registration.config import RegistrationConfig
+from d3dmm.training.config import Config
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.render.renderer import MeshRenderer, vertex_normals
+from d3dmm.core.mesh import vertex_normals
+from d3dmm.render.renderer import MeshRenderer
 from d3dmm.io.sample import load_sample
 from d3dmm.io.targets import load_target
 from d3dmm.registration.batch import register_dataset

@@ -172,10 +172,10 @@ def test_workers_end_with_their_parent(tmp_path):
         "import os, time\n"
         "from joblib import Parallel, delayed\n"
         "def task(i):\n"
-        "    from d3dmm.orphans import exit_with_parent\n"
-        "    exit_with_parent()\n"
-        "    print(os.getpid(), flush=True)\n"
-        "    time.sleep(120)\n"
+        "    from d3dmm.workers import worker_task\n"
+        "    with worker_task(True):\n"  # the set-up every pooled task runs under
+        "        print(os.getpid(), flush=True)\n"
+        "        time.sleep(120)\n"
         "Parallel(n_jobs=2)(delayed(task)(i) for i in range(2))\n")
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     workers = {int(parent.stdout.readline()), int(parent.stdout.readline())}

@@ -4,7 +4,7 @@ import shutil
 import numpy as np
 import pytest
 
-from d3dmm.config import Config
+from d3dmm.training.config import Config
 from d3dmm.core.model import MorphableModel
 from d3dmm.io.model_io import load_model_npz, save_model_npz
 from d3dmm.render.renderer import MeshRenderer

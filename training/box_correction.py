@@ -6,7 +6,7 @@ quarter of its height above the brows). On training renders where a face detecto
 the face, the landmark box is regressed on the detector's box: a shift of the centre in
 units of the box size and a scale per axis (their means: the correction), with the
 spread of what is left. The fitter file stores one correction per face detector
-(``meta["box_corrections"]``), which :meth:`d3dmm.fit.fitter.Fitter.fit_faces` applies when
+(:attr:`d3dmm.fit.fitter_meta.FitterMeta.box_corrections`), which :meth:`d3dmm.fit.fitter.Fitter.fit_faces` applies when
 the landmarker is the fitter's own.
 """
 

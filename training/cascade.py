@@ -6,11 +6,10 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from tqdm import tqdm
 
 from d3dmm.fit.cascade import Cascade, to_canonical_pose
 from d3dmm.fit.features import make_features
-from d3dmm.fit.regressor import LinearRegressor
+from d3dmm.optim.descent import learn
 
 from .photometric import augment
 from .regressors import make_learner
@@ -142,8 +141,7 @@ class CascadeTrainer:
 
 def learn_stages(features, current, goal, train, held, learner, n_stages, min_improvement=0.01, per_parameter=True,
                  progress=False):
-    """Learn a cascade's stages (equations 13-15): each regresses the remaining error from
-    the features at the current estimates, which it then moves.
+    """Learn a cascade's stages (equations 13-15) by :func:`d3dmm.optim.descent.learn`.
 
     Parameters
     ----------
@@ -174,44 +172,9 @@ def learn_stages(features, current, goal, train, held, learner, n_stages, min_im
     lambdas : list
         The lambda each stage chose (per parameter with ``per_parameter``).
     """
-    scale = np.maximum((goal - current)[train].std(axis=0), 1e-9)
-    errors = [_errors(current, goal, scale, train, held)]
-    stages, chosen = [], []
-    for _ in tqdm(range(n_stages), desc="cascade stages", disable=not progress):
-        x = features(current)
-        y = goal - current
-        reused = learner.reuses and bool(stages)
-        stage, lam = learner.learn(x, y, train, held, scale, stages)
-        updated = current + stage.predict(x)
-        column_wise = per_parameter and not reused  # a reused regressor stays as it was
-        if column_wise:
-            # A stage updates only the parameters it helps on held-out faces: the pose
-            # keeps improving for stages after the shape coefficients have stopped.
-            before = _column_errors(current, goal, scale, held)
-            keep = _column_errors(updated, goal, scale, held) < (1 - min_improvement) * before
-            if not keep.any():
-                break
-            stage = LinearRegressor(np.where(keep, stage.w, 0.0).astype(stage.w.dtype), np.where(keep, stage.b, 0.0))
-            updated = current + stage.predict(x)
-        stage_errors = _errors(updated, goal, scale, train, held)
-        if not column_wise and stage_errors["held_out"] > (1 - min_improvement) * errors[-1]["held_out"]:
-            break  # this stage would not help faces it has not seen
-        stages.append(stage)
-        current = updated
-        errors.append(stage_errors)
-        chosen.append(np.asarray(lam).tolist())
-    return stages, errors, chosen
-
-
-def _column_errors(current, goal, scale, rows):
-    return (((goal - current)[rows] / scale) ** 2).mean(axis=0)
-
-
-def _errors(current, goal, scale, train, held):
-    r = ((goal - current) / scale) ** 2
-    return {"train": float(r[train].mean()), "held_out": float(r[held].mean()),
-            "held_out_per_parameter": r[held].mean(axis=0).tolist(),
-            "held_out_rms": np.sqrt(((goal - current)[held] ** 2).mean(axis=0)).tolist()}
+    stages, errors, lambdas, _ = learn(features, current, goal, train, held, learner, n_stages, min_improvement,
+                                       per_parameter, progress=progress, desc="cascade stages")
+    return stages, errors, lambdas
 
 
 def _pad(alpha, k):

@@ -30,7 +30,7 @@ from d3dmm.io.targets import load_target
 from .detector import disturb_box
 from .methods.base import Start, TrainingSet, posed
 from .methods.registry import REFERENCE, REGIONS, methods_of, ordered, resolve
-from .train import TrainingImage, check_updater, train_detector
+from .train import TrainingImage, check_updater, lambda_selection, train_detector
 
 # Per-sample values a method's summary averages besides the regions.
 SUMMARY_KEYS = ("face_rigid", "facial_component_rigid", "yaw_deg", "pitch_deg", "roll_deg", "scale_rel",
@@ -94,13 +94,8 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None,
     detector, detector_report = train_detector(images, c)
     rng = np.random.default_rng([seed, fold])
     # Some training samples, from the detector's landmarks, for the methods that choose
-    # their regularisation by the face RMSE they reach.
-    pick = rng.choice(len(images), min(config.evaluation.lambda_samples, len(images)), replace=False)
-    selection = []
-    for i in pick:
-        s = load_sample(files[train_idx[i]])
-        lm = detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-        selection.append((SampleScorer(model, s), lm))
+    # their regularisation by the face RMSE they reach; the same rng then disturbs the test boxes.
+    selection = lambda_selection(model, [files[i] for i in train_idx], detector, config, rng)
     training = TrainingSet(model, images, [targets[i] for i in train_idx], config, detector, detector_report, selection)
     fitted = [cls(model, config).fit(training) for cls in methods]
     quick = [m for m in fitted if not m.slow]
@@ -468,17 +463,9 @@ def _method_notes(model, config, names):
 
 def _run_and_write(model, files, targets, fold_of, fold, config, out, classes, slow, own_process):
     """One fold, its fits first and then its JSON (a fold counts as done once that exists)."""
-    from contextlib import nullcontext
+    from d3dmm.workers import worker_task
 
-    from threadpoolctl import threadpool_limits
-
-    if own_process:  # a pool's worker: one thread, ends with its parent
-        from d3dmm.orphans import exit_with_parent
-        from d3dmm.render.renderer import set_raycast_threads
-
-        exit_with_parent()
-        set_raycast_threads(1)
-    with threadpool_limits(limits=1) if own_process else nullcontext():
+    with worker_task(own_process):  # own_process: a pool's worker (one thread, ends with its parent)
         record = run_fold(model, files, targets, fold_of, fold, config, config.evaluation.seed,
                           fits_path=out / "folds" / f"fold{fold:02d}_fits.npz", methods=classes, slow=slow)
     write_json(out / "folds" / f"fold{fold:02d}.json", record)

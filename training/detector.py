@@ -7,6 +7,7 @@ import numpy as np
 from d3dmm.fit.canonical import box_frame, check_image, landmark_box
 from d3dmm.fit.detector import LandmarkDetector
 from d3dmm.fit.features import Features
+from d3dmm.optim.descent import learn
 
 from .regressors import RidgeLearner
 from .ridge import group_split
@@ -82,26 +83,24 @@ class DetectorTrainer:
         base = np.array([box_frame(landmark_box(lm[indices]), self.size, self.margin).to_canonical(lm[indices])
                          for lm in landmarks])
         mean_shape = base.mean(axis=0)
-        current = np.repeat(mean_shape[None], len(truths), axis=0)
+        n = len(truths)
+        start = np.repeat(mean_shape[None], n, axis=0).reshape(n, -1)  # flat: (n, 2L)
         train, held = group_split(groups, self.held_out_fraction, rng)
         detector = LandmarkDetector(indices, mean_shape, [], self.size, self.margin,
                                     Features(self.cell_px, self.n_cells))
-        learner = RidgeLearner(self.lambdas, seed=self.seed)
-        errors = [self._errors(current, truths, train, held)]
-        chosen = []
-        for _ in range(self.n_stages):
-            x = np.array([detector.sample(detector.features.source(g), c) for g, c in zip(grays, current)])
-            y = (truths - current).reshape(len(truths), -1)
-            # Stages learn from the training identities only; the held-out ones choose lambda
-            # and report honestly how a stage does on faces it never saw.
-            stage, lam = learner.learn(x, y, train, held, np.ones(y.shape[1]))
-            current = current + stage.predict(x).reshape(current.shape)
-            detector.stages.append(stage)
-            chosen.append(lam)
-            errors.append(self._errors(current, truths, train, held))
+
+        def features(current):
+            return np.array([detector.sample(detector.features.source(g), c.reshape(-1, 2))
+                             for g, c in zip(grays, current)])
+
+        # Stages learn from the training identities only; the held-out ones choose lambda
+        # and report honestly how a stage does on faces it never saw. Every stage is kept
+        # (no held-out stop), errors in landmark px rather than the descent's scaled units.
+        detector.stages, _, self.lambdas_, history = learn(
+            features, start, truths.reshape(n, -1), train, held, RidgeLearner(self.lambdas, seed=self.seed),
+            self.n_stages, min_improvement=None, per_parameter=False, scale=np.ones(start.shape[1]))
         self.detector_ = detector
-        self.stage_errors_ = errors
-        self.lambdas_ = chosen
+        self.stage_errors_ = [self._errors(c.reshape(truths.shape), truths, train, held) for c in [start, *history]]
         return self
 
     @staticmethod

@@ -15,6 +15,7 @@ import tempfile
 import numpy as np
 
 from d3dmm.core.contour import CHIN, contour_candidates
+from d3dmm.core.mesh import triangle_edges
 from d3dmm.fit.posefit import fit_pose
 
 _FLIP = np.array([1.0, -1.0, -1.0])
@@ -97,9 +98,8 @@ def edge_topology(triangles):
     adjacent_faces, adjacent_vertices : list of [int, int]
     """
     tri = np.asarray(triangles, dtype=np.int64)
-    edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    faces = np.tile(np.arange(len(tri)), 3) + 1
-    edges.sort(axis=1)
+    edges = triangle_edges(tri)
+    faces = np.tile(np.arange(len(tri)), 3) + 1  # the face of each of triangle_edges' rows
     order = np.lexsort((edges[:, 1], edges[:, 0]))
     edges, faces = edges[order], faces[order]
     unique, start, count = np.unique(edges, axis=0, return_index=True, return_counts=True)

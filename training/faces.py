@@ -17,7 +17,7 @@ import numpy as np
 from d3dmm.core import procedural
 from d3dmm.io.builtin import identity_rng
 from d3dmm.core.landmarks import BROWS, EYES, MOUTH, NOSTRILS
-from d3dmm.render.renderer import vertex_normals
+from d3dmm.core.mesh import vertex_normals
 from d3dmm.core.similarity import aligned
 
 IDENTITY_STREAM = 1
@@ -124,7 +124,7 @@ class IdentitySource:
 
     def _make(self, index):
         rng = identity_rng(self.seed, index, stream=IDENTITY_STREAM)
-        # Its own stream: without albedo detail a data set is the one made before it existed.
+        # Its own stream, so switching albedo detail on or off changes no other draw of the identity.
         look = identity_rng(self.seed, index, stream=ALBEDO_DETAIL_STREAM)
         model = self.model
         if self.procedural:

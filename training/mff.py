@@ -28,10 +28,13 @@ import cv2
 import numpy as np
 
 from d3dmm.core.contour import contour_candidates, outline_vertices
-from d3dmm.fit.landmark_fit import projection_jacobian
+from d3dmm.fit.posefit import projection_jacobian
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.render.renderer import MeshRenderer, vertex_normals
-from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.core.mesh import border_vertices, vertex_normals
+from d3dmm.render.renderer import MeshRenderer
+from d3dmm.core.rotation import matrix_to_rotvec
+from d3dmm.optim.gauss_newton import (GaussianPrior, NormalEquations, Residuals, RotationBlock, State, huber_weights,
+                                      iterate)
 
 SAMPLE_SEED = 7
 
@@ -82,7 +85,7 @@ class MultiFeatureFitter:
     Parameters
     ----------
     model : MorphableModel
-    settings : d3dmm.config.MffConfig
+    settings : d3dmm.training.config.MffConfig
     """
 
     def __init__(self, model, settings):
@@ -92,7 +95,7 @@ class MultiFeatureFitter:
         self.ks = min(s.shape_components, model.n_components)
         self.has_albedo = model.albedo_mean is not None
         self.kb = min(s.albedo_components, len(model.albedo_variances)) if self.has_albedo else 0
-        face = np.flatnonzero(model.regions["face"] & ~_border(model))
+        face = np.flatnonzero(model.regions["face"] & ~border_vertices(model.triangles, model.n_vertices))
         rng = np.random.default_rng(SAMPLE_SEED)
         self.sampled = np.sort(rng.choice(face, min(s.vertices, len(face)), replace=False))
         self.candidates = contour_candidates(model)
@@ -150,8 +153,13 @@ class MultiFeatureFitter:
             j = min(len(prior_sigma), ks)
             prior_mean[:j] = a[:j]
             prior_w[:j] = 1.0 / np.asarray(prior_sigma[:j], dtype=float) ** 2
-        b = np.zeros(kb)
-        log_s, rot, t = pose.log_scale, pose.rotation.copy(), np.array([pose.tx, pose.ty])
+        n_par = ks + 6 + kb
+        # Step and State.x: (a, log s, rotation vector, t, b), the rotation applied on the left.
+        state = State(np.concatenate([a, [pose.log_scale, 0.0, 0.0, 0.0, pose.tx, pose.ty], np.zeros(kb)]),
+                      pose.rotation.copy())
+        # The priors of the standardised shape (centred on the start where it is trusted) and albedo.
+        prior = GaussianPrior(np.concatenate([prior_w, np.zeros(6), np.ones(kb)]),
+                              np.concatenate([prior_mean, np.zeros(6 + kb)]))
         landmarks = np.asarray(landmarks, dtype=float)
         use = model.defined_landmarks
         use = use[np.isfinite(landmarks[use]).all(axis=1)]
@@ -159,88 +167,80 @@ class MultiFeatureFitter:
         rest = model.instance(np.concatenate([np.zeros(ks), alpha[ks:]]))  # mean plus the kept components
         iterations = 0
         pixel_rms = float("nan")
+        level = visible = None
+
+        def terms(state):
+            """Pixels, landmarks and outline at ``state`` on the current ``level`` (None: too little visible)."""
+            nonlocal visible, pixel_rms
+            a, log_s, rot, t, b = state.x[:ks], state.x[ks], state.rotation, state.x[ks + 4 : ks + 6], state.x[ks + 6 :]
+            shape = rest + basis_full @ a
+            scale = np.exp(log_s)
+            if visible is None:  # once per level: which sampled vertices the camera sees
+                cam = shape @ rot.T
+                visible = MeshRenderer(cam, model.triangles).visible(tolerance_mm=1.0)[self.sampled]
+            normals = vertex_normals(shape @ rot.T, model.triangles)
+            facing = normals[self.sampled, 2] < -0.1
+            # Normals of the visible side face the camera (-z).
+            vis = np.flatnonzero(visible & facing)
+            if len(vis) < 50:
+                return None
+            vid = self.sampled[vis]
+            x = shape[vid] @ rot.T
+            uv = scale * x[:, :2] + t
+            samp = _bilinear(level.stack, uv * level.scale)  # (m, 9)
+            colour, grad = samp[:, :3], np.stack([samp[:, 3:6], samp[:, 6:9]], axis=2) * level.scale  # per image px
+            albedo = self.albedo_mean[vis] + self.albedo_basis[vis] @ b  # (m, 3)
+            shading_basis = sh_basis(normals[vid])
+            light = _solve_lighting(albedo, shading_basis, colour)  # (9, 3)
+            shading = shading_basis @ light  # (m, 3)
+            r_pix = colour - albedo * shading  # (m, 3)
+            sigma = 1.4826 * np.median(np.abs(r_pix)) + 1e-3
+            w_pix = huber_weights(r_pix, s.huber, sigma) * (s.pixel_weight / sigma**2)
+            pixel_rms = float(np.sqrt(np.mean(r_pix**2)))
+            # d(projection)/d(params), per vertex (m, 2, ks + 6)
+            jg = projection_jacobian(x, scale, rot, basis_full[vid])
+            # pixels: r = I(u) - A S, J = -dr: -dI/du du/dgeo for the geometry, S times the basis for b
+            j_pix = -np.einsum("mcd,mdp->mcp", grad, jg)  # (m, 3, ks + 6)
+            j_alb = self.albedo_basis[vis] * shading[:, :, None]  # (m, 3, kb)
+            jp = np.concatenate([j_pix, j_alb], axis=2).reshape(-1, n_par)
+            out = [Residuals(r_pix.reshape(-1), jp, w_pix.reshape(-1))]
+            # landmarks, the jaw on the current outline
+            ids = self.landmark_ids[use].copy()
+            outline = outline_vertices(self.candidates, shape, rot)
+            for row, i in enumerate(use):
+                if int(i) in outline:
+                    ids[row] = outline[int(i)]
+            xl = shape[ids] @ rot.T
+            r_lm = (landmarks[use] - (scale * xl[:, :2] + t)).reshape(-1)
+            jl = projection_jacobian(xl, scale, rot, basis_full[ids])
+            sigma_lm = s.landmark_sigma_mm * scale
+            jl = np.concatenate([jl, np.zeros((len(ids), 2, kb))], axis=2).reshape(-1, n_par)
+            out.append(NormalEquations(jl.T @ jl / sigma_lm**2, jl.T @ r_lm / sigma_lm**2, r_lm @ r_lm / sigma_lm**2))
+            # the outline against the image's edges: its distance to them, whose target is 0
+            cids = np.array(sorted(outline.values()), dtype=np.int64)  # none on a model without a jaw
+            xc = shape[cids] @ rot.T
+            uc = scale * xc[:, :2] + t
+            d = _bilinear(level.dist, uc * level.scale)  # level px
+            near = d[:, 0] < s.contour_truncate_px
+            if near.any():
+                jc = projection_jacobian(xc[near], scale, rot, basis_full[cids[near]])
+                jc = np.einsum("md,mdp->mp", d[near, 1:] * level.scale, jc)  # level px per param
+                jc = np.concatenate([jc, np.zeros((int(near.sum()), kb))], axis=1)
+                wc = 1.0 / (s.contour_sigma_px ** 2)
+                r_c = -d[near, 0]
+                out.append(NormalEquations(wc * jc.T @ jc, wc * jc.T @ r_c, wc * (r_c @ r_c)))
+            return out
+
         for factor, n_iter in zip(s.levels, s.iterations):
             level = _Level(image, int(factor))
             visible = None
-            for _ in range(int(n_iter)):
-                shape = rest + basis_full @ a
-                scale = np.exp(log_s)
-                if visible is None:  # once per level: which sampled vertices the camera sees
-                    cam = shape @ rot.T
-                    visible = MeshRenderer(cam, model.triangles).visible(tolerance_mm=1.0)[self.sampled]
-                normals = vertex_normals(shape @ rot.T, model.triangles)
-                facing = normals[self.sampled, 2] < -0.1
-                # Normals of the visible side face the camera (-z).
-                vis = np.flatnonzero(visible & facing)
-                if len(vis) < 50:
-                    break
-                vid = self.sampled[vis]
-                x = shape[vid] @ rot.T
-                uv = scale * x[:, :2] + t
-                samp = _bilinear(level.stack, uv * level.scale)  # (m, 9)
-                colour, grad = samp[:, :3], np.stack([samp[:, 3:6], samp[:, 6:9]], axis=2) * level.scale  # per image px
-                albedo = self.albedo_mean[vis] + self.albedo_basis[vis] @ b  # (m, 3)
-                shading_basis = sh_basis(normals[vid])
-                light = _solve_lighting(albedo, shading_basis, colour)  # (9, 3)
-                shading = shading_basis @ light  # (m, 3)
-                r_pix = (albedo * shading - colour)  # (m, 3)
-                sigma = 1.4826 * np.median(np.abs(r_pix)) + 1e-3
-                z = np.abs(r_pix) / sigma
-                w_pix = np.where(z <= s.huber, 1.0, s.huber / np.maximum(z, 1e-12)) * (s.pixel_weight / sigma**2)
-                pixel_rms = float(np.sqrt(np.mean(r_pix**2)))
-                # d(projection)/d(params), per vertex (m, 2, ks + 6)
-                jg = projection_jacobian(x, scale, rot, basis_full[vid])
-                # pixels: r = A S - I(u);  dr/dgeo = -dI/du du/dgeo; dr/db = basis * S
-                j_pix = -np.einsum("mcd,mdp->mcp", grad, jg)  # (m, 3, ks + 6)
-                j_alb = self.albedo_basis[vis] * shading[:, :, None]  # (m, 3, kb)
-                n_par = ks + 6 + kb
-                H = np.zeros((n_par, n_par))
-                g = np.zeros(n_par)
-                jp = np.concatenate([j_pix, j_alb], axis=2).reshape(-1, n_par)
-                wp = w_pix.reshape(-1)
-                H += jp.T @ (jp * wp[:, None])
-                g += jp.T @ (wp * r_pix.reshape(-1))
-                # landmarks, the jaw on the current outline
-                ids = self.landmark_ids[use].copy()
-                outline = outline_vertices(self.candidates, shape, rot)
-                for row, i in enumerate(use):
-                    if int(i) in outline:
-                        ids[row] = outline[int(i)]
-                xl = shape[ids] @ rot.T
-                r_lm = (scale * xl[:, :2] + t) - landmarks[use]
-                jl = projection_jacobian(xl, scale, rot, basis_full[ids])
-                sigma_lm = s.landmark_sigma_mm * scale
-                jl = np.concatenate([jl, np.zeros((len(ids), 2, kb))], axis=2).reshape(-1, n_par)
-                H += jl.T @ jl / sigma_lm**2
-                g += jl.T @ r_lm.reshape(-1) / sigma_lm**2
-                # the outline against the image's edges
-                cids = np.array(sorted(outline.values()), dtype=np.int64)  # none on a model without a jaw
-                xc = shape[cids] @ rot.T
-                uc = scale * xc[:, :2] + t
-                d = _bilinear(level.dist, uc * level.scale)  # level px
-                near = d[:, 0] < s.contour_truncate_px
-                if near.any():
-                    jc = projection_jacobian(xc[near], scale, rot, basis_full[cids[near]])
-                    jc = np.einsum("md,mdp->mp", d[near, 1:] * level.scale, jc)  # level px per param
-                    jc = np.concatenate([jc, np.zeros((int(near.sum()), kb))], axis=1)
-                    wc = 1.0 / (s.contour_sigma_px ** 2)
-                    H += wc * jc.T @ jc
-                    g += wc * jc.T @ d[near, 0]
-                # priors (standardised coefficients)
-                H[np.arange(ks), np.arange(ks)] += prior_w
-                g[:ks] += prior_w * (a - prior_mean)
-                H[ks + 6 + np.arange(kb), ks + 6 + np.arange(kb)] += 1.0
-                g[ks + 6:] += b
-                H[np.diag_indices(n_par)] *= 1.0 + 1e-3  # damping
-                step = -np.linalg.solve(H, g)
-                a = a + step[:ks]
-                log_s += step[ks]
-                rot = rotvec_to_matrix(step[ks + 1 : ks + 4]) @ rot
-                t = t + step[ks + 4 : ks + 6]
-                b = b + step[ks + 6:]
+            for record in iterate(terms, state, iterations=int(n_iter), rotation=RotationBlock(ks + 1), prior=prior,
+                                  damping=1e-3):
+                state = record.state
                 iterations += 1
+        a, log_s, t, b = state.x[:ks], state.x[ks], state.x[ks + 4 : ks + 6], state.x[ks + 6 :]
         alpha[:ks] = a * self.std
-        out_pose = WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]),
+        out_pose = WeakPerspectivePose(float(log_s), matrix_to_rotvec(state.rotation), float(t[0]), float(t[1]),
                                        pose.depth_offset)
         info = {"seconds": time.perf_counter() - t0, "iterations": iterations, "pixel_rms": pixel_rms,
                 "albedo": b.tolist()}
@@ -255,14 +255,4 @@ def _solve_lighting(albedo, shading_basis, colour, ridge=1e-4):
         h = m.T @ m
         h[np.diag_indices(9)] += ridge * len(m)
         out[:, c] = np.linalg.solve(h, m.T @ colour[:, c])
-    return out
-
-
-def _border(model):
-    """(n,) bool: vertices on the mesh's open border (an edge of one triangle only)."""
-    tri = model.triangles
-    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    out = np.zeros(model.n_vertices, bool)
-    out[unique[counts == 1].ravel()] = True
     return out

@@ -1,53 +1,15 @@
 """Ridge regression for cascade stages, with lambda chosen on held-out groups.
 
-With fewer samples than features the dual form ``X^T (X X^T + lam I)^-1 Y`` is solved
-by Cholesky (far more accurate than the primal normal equations there); otherwise the
-primal ``(X^T X + lam I)^-1 X^T Y`` with ``X^T X`` accumulated in chunks, so memory does
-not grow with the number of samples. Features and targets are centred; the bias is
-not penalised.
+The solve, primal or dual, and the sweep over lambdas are :mod:`d3dmm.optim.ridge`'s; here
+is which rows learn and which choose, and how a lambda is chosen per target column.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
-CHUNK = 4096
-
-
-def ridge_fit(x, y, lam):
-    """Fit ``y ~ x @ w + b``.
-
-    Parameters
-    ----------
-    x : (n, d) float
-    y : (n, m) float
-    lam : float
-
-    Returns
-    -------
-    w : (d, m) float
-    b : (m,) float
-    """
-    x = np.asarray(x)
-    y = np.asarray(y, dtype=np.float64)
-    mx, my = x.mean(axis=0), y.mean(axis=0)
-    n, d = x.shape
-    if n < d:
-        xc = (x - mx).astype(np.float64)
-        k = xc @ xc.T
-        k[np.diag_indices_from(k)] += lam
-        w = xc.T @ cho_solve(cho_factor(k, lower=True, check_finite=False), y - my, check_finite=False)
-    else:
-        g = np.zeros((d, d))
-        r = np.zeros((d, y.shape[1]))
-        for start in range(0, n, CHUNK):
-            xc = (x[start : start + CHUNK] - mx).astype(np.float64)
-            g += xc.T @ xc
-            r += xc.T @ (y[start : start + CHUNK] - my)
-        g[np.diag_indices_from(g)] += lam
-        w = cho_solve(cho_factor(g, lower=True, check_finite=False), r, check_finite=False)
-    return w, my - mx @ w
+from d3dmm.optim import ridge
+from d3dmm.optim.ridge import fit as ridge_fit  # noqa: F401  (the name callers use)
 
 
 def group_split(groups, held_out_fraction, rng):
@@ -60,13 +22,6 @@ def group_split(groups, held_out_fraction, rng):
     held = rng.choice(unique, min(n_held, len(unique) - 1), replace=False)
     mask = np.isin(groups, held)
     return ~mask, mask
-
-
-def _shifted(k, lam):
-    """A copy of ``k + lam I`` (without allocating the identity: the Gram matrices are 200 MB)."""
-    out = k.copy()
-    out[np.diag_indices_from(out)] += lam
-    return out
 
 
 def choose_lambdas(errors, lambdas, per_target=False, tolerance=0.0):
@@ -99,28 +54,7 @@ def choose_lambdas(errors, lambdas, per_target=False, tolerance=0.0):
 
 
 def select_lambda(x, y, train, held_out, lambdas, scale, per_target=False, tolerance=0.0):
-    """The lambda with the lowest held-out error, and every lambda's error.
-
-    The error is the mean squared residual with each target column divided by ``scale``.
-    With ``per_target``, the lambda is chosen per column (see :func:`choose_lambdas`):
-    an ``(m,)`` array.
-    """
-    errors = []
-    for lam in lambdas:
-        w, b = ridge_fit(x[train], y[train], lam)
-        r = (y[held_out] - (x[held_out] @ w + b)) / scale
-        errors.append(np.mean(r**2, axis=0))
-    errors = np.array(errors)
-    lam = choose_lambdas(errors, lambdas, per_target, tolerance)
-    return (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
-
-
-def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, per_target=False, tolerance=0.0):
-    """One cascade stage's regression: lambda chosen on held-out rows, fitted on training rows.
-
-    In the dual case the Gram matrices are computed once (in float32, the costly
-    part) and shared by every lambda; lambda is chosen on at most ``max_select``
-    training rows, which keeps the choice cheap when there are thousands.
+    """The lambda with the lowest held-out error of fits on every training row, and every lambda's error.
 
     Parameters
     ----------
@@ -129,11 +63,48 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
     train, held_out : (n,) bool
     lambdas : sequence of float
     scale : (m,) float
+        The error is the mean squared residual with each target column divided by this.
+    per_target, tolerance
+        See :func:`choose_lambdas`.
+
+    Returns
+    -------
+    lam : float, or (m,) float with ``per_target``
+    errors : list of float
+        Held-out error per lambda, averaged over columns.
+    """
+    x, y = np.asarray(x), np.asarray(y, dtype=np.float64)
+    errors, _ = _sweep_and_fit(x, y, np.flatnonzero(train), np.flatnonzero(held_out), list(lambdas), scale)
+    lam = choose_lambdas(errors, lambdas, per_target, tolerance)
+    return (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
+
+
+def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, per_target=False, tolerance=0.0):
+    """One cascade stage's regression: lambda chosen on held-out rows, fitted on training rows.
+
+    The system (``X^T X`` or, with fewer training rows than features, the Gram matrix, in
+    float32: the costly part) is built once and shared by every lambda and the final fit.
+    In the dual case lambda is chosen on at most ``max_select`` training rows, which keeps
+    the choice cheap when there are thousands.
+
+    Parameters
+    ----------
+    x : (n, d) float
+        Used in single precision.
+    y : (n, m) float
+    train, held_out : (n,) bool
+    lambdas : sequence of float
+    scale : (m,) float
         Target spreads; the error is the mean squared residual in these units.
+    max_select : int
+    seed : int
+        Draws the selection rows.
     per_target : bool
         Choose lambda per target column (as scikit-learn's ``RidgeCV(alpha_per_target=True)``):
         the columns differ in how much the features say about them (a cascade's pose
         against its shape coefficients), so one lambda for all over- or under-smooths some.
+    tolerance : float
+        See :func:`choose_lambdas`.
 
     Returns
     -------
@@ -146,39 +117,57 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
     x = np.asarray(x, dtype=np.float32)
     y = np.asarray(y, dtype=np.float64)
     tr, ho = np.flatnonzero(train), np.flatnonzero(held_out)
-    if len(tr) >= x.shape[1]:
-        lam, errors = select_lambda(x, y, train, held_out, list(lambdas), scale, per_target, tolerance)
-        if not per_target:
-            w, b = ridge_fit(x[tr], y[tr], lam)
-            return w, b, lam, errors
-        w, b = np.zeros((x.shape[1], y.shape[1])), np.zeros(y.shape[1])
-        for value in np.unique(lam):
-            cols = lam == value
-            w[:, cols], b[cols] = ridge_fit(x[tr], y[tr][:, cols], value)
-        return w, b, lam, errors
-    xt = x[tr]  # a copy, centred in place: the (n, d) arrays are hundreds of MB
-    mx = xt.mean(axis=0)
-    my = y[tr].mean(axis=0)
-    xt -= mx
-    k_tr = (xt @ xt.T).astype(np.float64)
-    sel = np.arange(len(tr))  # positions within the training rows
-    if len(tr) > max_select:
-        sel = np.sort(np.random.default_rng(seed).choice(len(tr), max_select, replace=False))
-    k_sel = k_tr[np.ix_(sel, sel)]  # the selection rows' Gram matrix is a block of the training one
-    k_held = ((x[ho] - mx) @ xt[sel].T).astype(np.float64)
-    errors = []
-    y_sel = y[tr][sel]
-    for lam in lambdas:
-        a = cho_solve(cho_factor(_shifted(k_sel, lam), lower=True, overwrite_a=True, check_finite=False),
-                      y_sel - my, check_finite=False)
-        errors.append(np.mean(((y[ho] - (k_held @ a + my)) / scale) ** 2, axis=0))
-    errors = np.array(errors)  # (lambdas, m)
+    select = None
+    if x.shape[1] > len(tr) > max_select:
+        select = np.sort(np.random.default_rng(seed).choice(len(tr), max_select, replace=False))
+    lambdas = list(lambdas)
+    errors, fit = _sweep_and_fit(x, y, tr, ho, lambdas, scale, select)
     lam = choose_lambdas(errors, lambdas, per_target, tolerance)
-    a = np.empty((len(tr), y.shape[1]))
-    for value in np.unique(lam):  # one factorisation per distinct lambda
-        cols = lam == value
-        a[:, cols] = cho_solve(cho_factor(_shifted(k_tr, value), lower=True, overwrite_a=True, check_finite=False),
-                               y[tr][:, cols] - my[cols], check_finite=False)
-    # In single precision, like the Gram matrix: w sums the rows, it needs no more digits.
-    w = (xt.T @ a.astype(np.float32)).astype(np.float64)
-    return w, my - mx.astype(np.float64) @ w, (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
+    w, b = fit(lam if per_target else lam[0])
+    return w, b, (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
+
+
+def _sweep_and_fit(x, y, tr, ho, lambdas, scale, select=None):
+    """Every lambda's held-out error, and the fit on the training rows, from one system.
+
+    Parameters
+    ----------
+    x : (n, d) float
+    y : (n, m) float64
+    tr, ho : (n_train,), (n_held,) int
+        The training and held-out rows.
+    lambdas : list of float
+    scale : (m,) float
+    select : (k,) int or None
+        Dual case only: positions within ``tr`` whose fits score the lambdas (None: all).
+        Their Gram matrix is a block of the training one; the centring stays the training rows'.
+
+    Returns
+    -------
+    errors : (n_lambdas, m) float
+    fit : callable
+        ``fit(lam) -> (w (d, m), b (m,))`` on every training row, ``lam`` a float or (m,).
+    """
+    x_held, y_held = x[ho], y[ho]
+    if len(tr) >= x.shape[1]:
+        mx, my, gram, rhs = ridge.normal_equations(x[tr], y[tr])
+        errors = ridge.sweep(gram, rhs, lambda w: x_held @ w + (my - mx @ w), y_held, lambdas, scale)
+
+        def fit(lam):
+            w = ridge.solve(gram, rhs, lam)
+            return w, my - mx.astype(np.float64) @ w
+
+        return errors, fit
+    xt = x[tr]  # a copy, centred in place: the (n, d) arrays are hundreds of MB
+    mx, my = xt.mean(axis=0), y[tr].mean(axis=0)
+    xt -= mx
+    gram = ridge.kernel(xt, xt)
+    sel = np.arange(len(tr)) if select is None else select
+    k_held = ridge.kernel(x_held - mx, xt[sel])
+    errors = ridge.sweep(gram[np.ix_(sel, sel)], y[tr][sel] - my, lambda a: k_held @ a + my, y_held, lambdas, scale)
+
+    def fit(lam):
+        w = ridge.dual_weights(xt, ridge.solve(gram, y[tr] - my, lam))
+        return w, my - mx.astype(np.float64) @ w
+
+    return errors, fit

@@ -16,18 +16,17 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from d3dmm.config import DataConfig
 from d3dmm.io.fileio import write_json
 from d3dmm.io.model_io import save_model_npz
 from d3dmm.io.models import cached_model
-from d3dmm.orphans import exit_with_parent
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.render.renderer import MeshRenderer, set_raycast_threads
+from d3dmm.render.renderer import MeshRenderer
 from d3dmm.io.sample import Sample, load_sample, save_sample
+from d3dmm.workers import worker_task
 
 from .annotation import annotate, annotator_offsets
+from .config import DataConfig
 from .defects import add_depth_noise, defect_flags
 from .faces import IdentitySource
 from .scene import clutter, compose, random_light
@@ -78,7 +77,7 @@ def make_sample(model, identities, data, index):
     renderer = MeshRenderer(camera_vertices, model.triangles)
     light = random_light(rng)
     if data.specular > 0:
-        # Its own stream, so a data set without highlights is the one made before they existed.
+        # Its own stream, so switching highlights on or off changes no other draw of the sample.
         effects = np.random.default_rng(np.random.SeedSequence([int(data.seed), EFFECTS_STREAM, int(index)]))
         light = replace(light, specular=data.specular * effects.uniform(0.5, 1.5), shininess=effects.uniform(8.0, 32.0))
     rendering = renderer.render(h, w, ppm, albedo=face.albedo, light=light, shadows=data.shadows)
@@ -144,11 +143,8 @@ def _complete_meta(path):
 def _generate(out, model_path, data_dict, indices, previews, single_thread):
     data = DataConfig(**data_dict)
     model = cached_model(model_path)
-    if single_thread:  # in a pool's worker process
-        exit_with_parent()
-        set_raycast_threads(1)
     # One BLAS thread everywhere: a matrix product's bits must not depend on -j.
-    with threadpool_limits(limits=1):
+    with worker_task(single_thread, one_blas_thread=True):  # single_thread: in a pool's worker process
         return _generate_chunk(out, model, data, indices, previews)
 
 

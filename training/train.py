@@ -3,31 +3,37 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from tqdm import tqdm
 
 from d3dmm.fit.canonical import landmark_box
-from d3dmm.config import CascadeConfig
 from d3dmm.io.dataset import Dataset
 from d3dmm.fit.fitter import Fitter
+from d3dmm.fit.fitter_meta import BoxCorrection, CascadeStart, FitterMeta, TrainingReport
 from d3dmm.fit.landmark_fit import cascade_start
 from d3dmm.io.sample import load_image_and_landmarks, load_sample
 from d3dmm.io.targets import load_target
 
 from .cascade import CascadeTrainer
+from .config import CascadeConfig
 from .detector import DetectorTrainer, disturb_box
 from .regressors import check_updater
 
 
 @dataclass(frozen=True, eq=False)
 class TrainingImage:
-    """What training needs of a sample: its image, landmarks and identity (not its depth)."""
+    """What training needs of a sample: its image, landmarks and identity (not its depth).
+
+    ``path`` is its sample file, where it came from one (:func:`load_training_set`): the
+    baselines' lambdas are chosen on the depth read from it (:func:`choose_baseline_lambdas`).
+    """
 
     image: np.ndarray
     landmarks: np.ndarray
     identity: str
+    path: object = None
 
 
 def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
@@ -77,10 +83,10 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
                              f"has {model.n_components}")
         if targets_dir is not None:
             targets.append((t.alpha, t.pose))
-            samples.append(TrainingImage(*load_image_and_landmarks(file)))
+            samples.append(TrainingImage(*load_image_and_landmarks(file), path=file))
         else:
             targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
-            samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity))
+            samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity, path=file))
     if not samples:
         raise ValueError(f"{data_dir}: no sample with a target")
     return samples, targets
@@ -88,8 +94,8 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
 
 def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift, n_shape, start):
     """Augmented starts: per sample, ``n`` disturbed boxes, detected landmarks, and the
-    cascade's start from them (:func:`d3dmm.fit.landmark_fit.cascade_start`, ``start`` its
-    ``{"kind", "sigma_mm"}``).
+    cascade's start from them (:func:`d3dmm.fit.landmark_fit.cascade_start`, ``start`` a
+    :class:`d3dmm.fit.fitter_meta.CascadeStart`).
 
     Returns
     -------
@@ -100,7 +106,7 @@ def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shif
         box = landmark_box(s.landmarks[detector.indices])
         for _ in range(n):
             lm = detector.detect(s.image, disturb_box(box, rng, box_scale, box_shift))
-            out.append((i, lm, cascade_start(fitter_model, lm, n_shape, start["kind"], start["sigma_mm"])))
+            out.append((i, lm, cascade_start(fitter_model, lm, n_shape, start.kind, start.sigma_mm)))
     return out
 
 
@@ -157,7 +163,7 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
         detector, detector_report = train_detector(samples, c)
     t1 = time.perf_counter()
     k = min(c.shape_components, model.n_components)
-    start = {"kind": c.start, "sigma_mm": c.start_sigma_mm}
+    start = CascadeStart(c.start, c.start_sigma_mm)
     starts = initialisations(model, detector, samples, c.augmentations, rng, c.box_scale, c.box_shift, k, start)
     t2 = time.perf_counter()
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
@@ -178,5 +184,128 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
         "samples": len(samples), "augmented_samples": len(starts),
         "detector_seconds": t1 - t0, "initialisation_seconds": t2 - t1, "cascade_seconds": t3 - t2,
     }
-    fitter = Fitter(model, detector, trainer.cascade_, meta={"config": asdict(c), "training": report, "start": start})
+    meta = FitterMeta(start=start, training=TrainingReport.from_report(report), config=asdict(c))
+    return Fitter(model, detector, trainer.cascade_, meta), report
+
+
+def train_complete_fitter(model, samples, targets, config, baselines=(), progress=True):
+    """:func:`train_fitter`, then what a fitter file holds besides its learners: each face
+    detector's box correction (:func:`d3dmm.training.box_correction.learn_box_corrections`,
+    for photographs) and the baselines' lambdas (:func:`choose_baseline_lambdas`, for
+    ``d3dmm evaluate``), both chosen on the same samples (``d3dmm train``).
+
+    Parameters
+    ----------
+    model : MorphableModel
+    samples : list of TrainingImage
+        With their files (:func:`load_training_set`).
+    targets : list of ((k,) float mm, WeakPerspectivePose)
+    config : Config
+        ``[cascade]`` trains the fitter; ``[evaluation]`` sets the lambda choice.
+    baselines : sequence of type
+        The regularised method classes whose lambdas to choose
+        (:func:`d3dmm.training.methods.registry.regularised_methods`; none: no lambdas). Each
+        of ``[evaluation] lambda_samples`` samples is fitted by each with every value of its
+        grid and scored against its depth.
+
+    Returns
+    -------
+    fitter : Fitter
+    report : dict
+        :func:`train_fitter`'s, with ``box_corrections``, ``baseline_lambdas`` (empty without
+        ``baselines``) and their seconds (``box_correction_seconds``, ``lambda_seconds``).
+    """
+    from .box_correction import learn_box_corrections
+
+    fitter, report = train_fitter(model, samples, targets, config.cascade, progress=progress)
+    t0 = time.perf_counter()
+    corrections = learn_box_corrections(samples, seed=config.cascade.seed)
+    t1 = time.perf_counter()
+    lambdas = choose_baseline_lambdas(model, samples, targets, fitter.detector, config, baselines, progress)
+    t2 = time.perf_counter()
+    fitter.meta = replace(fitter.meta, box_corrections={k: BoxCorrection.from_dict(v, f"box_corrections.{k}")
+                                                        for k, v in corrections.items()},
+                          lambdas={k: v["lambda"] for k, v in lambdas.items()})
+    report = {**report, "box_corrections": corrections, "baseline_lambdas": lambdas,
+              "box_correction_seconds": t1 - t0, "lambda_seconds": t2 - t1}
     return fitter, report
+
+
+# The random stream of the lambda choice at train time (a cross-validation fold draws its
+# selection from ``[seed, fold]``, so a fold's numbers do not depend on it).
+LAMBDA_STREAM = 13
+
+
+def lambda_selection(model, files, detector, config, rng):
+    """Training samples to choose the baselines' lambdas on, each with the landmarks the
+    detector finds in a disturbed box round its true ones (as a test sample gets its start).
+
+    Parameters
+    ----------
+    model : MorphableModel
+    files : list of path
+        The training samples' files; only the chosen ones are read, with their depth.
+    detector : LandmarkDetector
+    config : Config
+        ``[evaluation] lambda_samples`` samples are chosen, their boxes disturbed by up to
+        ``[cascade] box_scale`` and ``box_shift``.
+    rng : numpy.random.Generator
+        Draws the samples, then each one's box.
+
+    Returns
+    -------
+    list of (d3dmm.evaluation.protocol.SampleScorer, (68, 2) float px)
+    """
+    from d3dmm.evaluation.protocol import SampleScorer
+
+    c = config.cascade
+    pick = rng.choice(len(files), min(config.evaluation.lambda_samples, len(files)), replace=False)
+    selection = []
+    for i in pick:
+        s = load_sample(files[i])
+        lm = detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+        selection.append((SampleScorer(model, s), lm))
+    return selection
+
+
+def choose_baseline_lambdas(model, samples, targets, detector, config, methods, progress=False):
+    """Each regularised baseline's lambda, chosen on the fitter's training samples as a
+    cross-validation fold chooses it on its training identities
+    (:meth:`d3dmm.training.methods.base.RegularisedMethod.fit`, on a
+    :func:`lambda_selection` drawn from ``[evaluation] seed`` and ``LAMBDA_STREAM``), for
+    ``d3dmm evaluate`` to score the baselines with (:attr:`FitterMeta.lambdas`).
+
+    Parameters
+    ----------
+    model : MorphableModel
+    samples : list of TrainingImage
+        With their files (:func:`load_training_set`).
+    targets : list of ((k,) float mm, WeakPerspectivePose)
+    detector : LandmarkDetector
+        The fitter's.
+    config : Config
+    methods : sequence of type
+        :class:`d3dmm.training.methods.base.RegularisedMethod` subclasses
+        (:func:`d3dmm.training.methods.registry.regularised_methods`).
+
+    Returns
+    -------
+    dict
+        Method name to ``{"lambda": float, "grid": list of float, "face_rmse_mm": list of
+        float}``: the value chosen, the values tried and each one's mean face RMSE (mm).
+    """
+    from .methods.base import TrainingSet
+
+    if not methods:
+        return {}
+    if any(s.path is None for s in samples):
+        raise ValueError("choosing the baselines' lambdas: the training samples need their files (load_training_set)")
+    rng = np.random.default_rng([config.evaluation.seed, LAMBDA_STREAM])
+    selection = lambda_selection(model, [s.path for s in samples], detector, config, rng)
+    training = TrainingSet(model, samples, targets, config, detector, selection=selection)
+    out = {}
+    for cls in tqdm(methods, desc="baseline lambdas", disable=not progress):
+        method = cls(model, config).fit(training)
+        out[cls.name] = {"lambda": float(method.lambda_), "grid": [float(v) for v in getattr(config.evaluation, cls.grid)],
+                         "face_rmse_mm": method.lambda_scores_}
+    return out

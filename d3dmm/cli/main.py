@@ -50,7 +50,7 @@ def _model(args, config, default=None):
 
 
 def _cmd_synth(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
 
     config = load_config(args.config)
     data = config.data
@@ -71,7 +71,7 @@ def _cmd_synth(args):
 
 
 def _cmd_model(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
     from d3dmm.io.model_io import save_model_npz
 
     model, _ = _model(args, load_config(args.config))
@@ -91,7 +91,7 @@ def _cmd_model(args):
 
 
 def _cmd_register(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
 
     config = load_config(args.config)
     from d3dmm.registration.batch import register_dataset
@@ -113,23 +113,40 @@ def _dataset_model(data_dir):
 
 
 def _cmd_train(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
 
     config = load_config(args.config)
-    from d3dmm.training.box_correction import learn_box_corrections
-    from d3dmm.training.train import load_training_set, train_fitter
+    import time
 
+    from d3dmm.io.fileio import write_json
+    from d3dmm.training.methods.registry import regularised_methods
+    from d3dmm.training.train import load_training_set, train_complete_fitter
+
+    start = time.perf_counter()
     model, _ = _model(args, config, default=_dataset_model(args.data))
     samples, targets = load_training_set(args.data, args.targets, model=model)
-    fitter, report = train_fitter(model, samples, targets, config.cascade)
-    # For photos: how each face detector's box relates to the landmark detector's.
-    fitter.meta["box_corrections"] = learn_box_corrections(samples, seed=config.cascade.seed)
-    fitter.save(args.out)
-    print(json.dumps({"out": args.out, "cascade_stages": len(fitter.cascade.stages),
-                      "cascade_stage_errors": report["cascade_stage_errors"],
-                      "detector_held_out_px": [e["held_out_px"] for e in report["detector_stage_errors"]],
-                      "samples": report["samples"], "augmented_samples": report["augmented_samples"]}))
+    # With each face detector's box correction (for photos) and the baselines' lambdas (for evaluate).
+    fitter, report = train_complete_fitter(model, samples, targets, config,
+                                           baselines=regularised_methods(config.evaluation.methods))
+    out, report_path = Path(args.out), train_report_path(args.out)
+    fitter.save(out)
+    errors = report["cascade_stage_errors"]
+    report = {"fitter": str(out), "cascade_stages": len(fitter.cascade.stages), **report,
+              "seconds": time.perf_counter() - start}
+    write_json(report_path, report)
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        print(f"wrote {out}: {report['cascade_stages']} of at most {config.cascade.stages} cascade stages kept, "
+              f"held-out error {errors[-1]['held_out']:.3f} (start {errors[0]['held_out']:.3f}), "
+              f"{report['seconds']:.0f} s; report {report_path}")
     return 0
+
+
+def train_report_path(fitter_path):
+    """Where ``d3dmm train`` writes its report: ``FITTER.json`` beside ``FITTER.npz``."""
+    path = Path(fitter_path)
+    return path.with_name(path.name + ".json") if path.suffix == ".json" else path.with_suffix(".json")
 
 
 # Exit codes: 1 some item of a batch failed (the others are done), 2 bad input or a file that
@@ -206,7 +223,7 @@ def _cmd_fit(args):
                     t_yaw, t_pitch, t_roll = WeakPerspectivePose.from_vector(sample.pose).euler
                     truth = f" (true {t_yaw:.1f} {t_pitch:.1f} {t_roll:.1f})"
             else:
-                image = read_image(path, args.max_pixels)
+                image = read_image(path, args.max_pixels, checked=True)  # its header was checked above
                 fitter.landmarker = landmarker("photo", args.landmarker)
             if image_box is not None:
                 faces = [(None, fitter.fit(image, box=image_box))]
@@ -252,7 +269,7 @@ def _check_earlier_output(stem, path):
 
 
 def _cmd_crossval(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
 
     config = load_config(args.config)
     from d3dmm.training.crossval import crossval
@@ -263,7 +280,7 @@ def _cmd_crossval(args):
 
 
 def _cmd_learning_curve(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
 
     config = load_config(args.config)
     try:
@@ -280,7 +297,7 @@ def _cmd_learning_curve(args):
 
 
 def _cmd_evaluate(args):
-    from d3dmm.config import load_config
+    from d3dmm.training.config import load_config
     from d3dmm.fit.fitter import Fitter
 
     config = load_config(args.config)
@@ -320,12 +337,15 @@ def build_parser():
     p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("train", help="train a fitter (landmark detector and cascade)",
-                       description="Train the landmark detector and the discriminative cascade; writes one .npz.")
+                       description="Train the landmark detector and the discriminative cascade, and choose the "
+                                   "baselines' lambdas on the same samples; writes one .npz and its report .json.")
     _add_config(p)
     p.add_argument("--data", required=True, metavar="DIR", help="data set directory")
     p.add_argument("--targets", metavar="DIR", help="registration output (d3dmm register); default the synthetic ground truth")
     _add_model(p, "the data set's own model.npz")
-    p.add_argument("--out", required=True, metavar="FITTER.npz")
+    p.add_argument("--out", required=True, metavar="FITTER.npz",
+                   help="the fitter; its training report (stage errors, lambdas, seconds) goes to FITTER.json")
+    p.add_argument("--json", action="store_true", help="print the training report (JSON) instead of one line")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("fit", help="fit images with a trained fitter",

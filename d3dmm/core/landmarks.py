@@ -1,4 +1,6 @@
-"""The iBUG / Multi-PIE 68-point markup: index groups (0-based)."""
+"""The iBUG / Multi-PIE 68-point markup: index groups (0-based), and the check of a landmark array."""
+
+import numpy as np
 
 N_LANDMARKS = 68
 # The fewest landmarks a model may define. A weak-perspective pose has 6 degrees of
@@ -24,3 +26,32 @@ EYES = RIGHT_EYE + LEFT_EYE
 # jaw but the chin on the visible outline, the brows on the eyebrow's upper edge, the upper nose
 # bridge on the ridge as seen. Registration leaves them out of annotated data.
 SLIDING = tuple(i for i in JAW if i != 8) + BROWS + NOSE_BRIDGE[:3]
+
+
+def check_landmarks(landmarks, where="landmarks", infinite=None, wrong_shape="expected shape (68, 2), got"):
+    """The landmarks as a ``(68, 2)`` float array (x, y px; NaN where unknown), checked.
+
+    Parameters
+    ----------
+    landmarks : array_like
+    where : str
+        Names them in the messages.
+    infinite : str, optional
+        Refuse infinite values too, with ``"{where}: {infinite}"``.
+    wrong_shape : str
+        The message for another shape is ``"{where}: {wrong_shape} {shape}"``.
+
+    Returns
+    -------
+    (68, 2) float
+
+    Raises
+    ------
+    ValueError
+    """
+    landmarks = np.asarray(landmarks, dtype=float)
+    if landmarks.shape != (N_LANDMARKS, 2):
+        raise ValueError(f"{where}: {wrong_shape} {landmarks.shape}")
+    if infinite is not None and np.isinf(landmarks).any():
+        raise ValueError(f"{where}: {infinite}")
+    return landmarks

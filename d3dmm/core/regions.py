@@ -42,7 +42,7 @@ def scan_visible_face(mean, triangles, landmark_ids, margin=FACE_MARGIN):
     -------
     (n,) bool
     """
-    from d3dmm.render.renderer import vertex_normals
+    from d3dmm.core.mesh import vertex_normals
 
     mean = np.asarray(mean, dtype=float)
     front = vertex_normals(mean, triangles)[:, 2] < 0

@@ -99,9 +99,13 @@ def check_image(image):
     return image
 
 
-def to_gray(image):
-    """A grey float32 image in [0, 1] from (H, W) or (H, W, 3) uint8 or float (see :func:`check_image`)."""
-    image = check_image(image)
+def to_gray(image, checked=False):
+    """A grey float32 image in [0, 1] from (H, W) or (H, W, 3) uint8 or float (see :func:`check_image`).
+
+    ``checked``: the image already passed :func:`check_image`, which is then not run again.
+    """
+    if not checked:
+        image = check_image(image)
     gray = image.astype(np.float32)
     if image.dtype == np.uint8:
         gray *= np.float32(1.0 / 255.0)

@@ -19,8 +19,9 @@ import numpy as np
 from d3dmm.fit.canonical import Frame
 from d3dmm.fit.features import Features
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.render.renderer import vertex_normals
+from d3dmm.core.mesh import vertex_normals
 from d3dmm.core.rotation import rotvec_to_matrix
+from d3dmm.optim import descent
 
 
 def to_canonical_pose(pose, frame):
@@ -116,8 +117,8 @@ class Cascade:
         lm_c = frame.to_canonical(initial_landmarks)
         params = np.empty((len(self.stages) + 1, self.n_shape + 6))
         params[0] = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])
-        for t, stage in enumerate(self.stages):
-            params[t + 1] = params[t] + stage.predict(self.sample(hog, constants, params[t], lm_c))
+        _, history = descent.run(self.stages, lambda p: self.sample(hog, constants, p, lm_c), params[0])
+        params[1:] = np.reshape(history, (len(history), params.shape[1]))
         return params, frame
 
     def to_image(self, params, frame):

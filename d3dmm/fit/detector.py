@@ -9,6 +9,7 @@ import numpy as np
 from d3dmm.fit.canonical import box_frame, check_image
 from d3dmm.fit.features import Features
 from d3dmm.core.landmarks import N_LANDMARKS
+from d3dmm.optim import descent
 
 
 @dataclass(eq=False)
@@ -45,16 +46,17 @@ class LandmarkDetector:
         """Canonical landmark estimates after each stage: list of (L, 2), first the start."""
         frame = box_frame(box, self.size, self.margin)
         source = self.features.source(frame.warp(image))
-        shape = self.mean_shape.copy()
-        history = [shape.copy()]
-        for stage in self.stages[: stages if stages is not None else len(self.stages)]:
-            shape = shape + stage.predict(self.sample(source, shape)).reshape(-1, 2)
-            history.append(shape.copy())
-        return frame, history
+        stages = self.stages[: stages if stages is not None else len(self.stages)]
+        _, history = descent.run(stages, lambda shape: self.sample(source, shape), self.mean_shape)
+        return frame, [self.mean_shape.copy(), *history]
 
     def detect(self, image, box):
         """Landmarks ``(68, 2)`` in image pixels (NaN for those it does not predict)."""
-        frame, history = self.run(check_image(image), box)
+        return self.detect_checked(check_image(image), box)
+
+    def detect_checked(self, image, box):
+        """:meth:`detect` of an image already through :func:`~d3dmm.fit.canonical.check_image`."""
+        frame, history = self.run(image, box)
         out = np.full((N_LANDMARKS, 2), np.nan)
         out[self.indices] = frame.to_image(history[-1])
         return out

@@ -3,9 +3,10 @@
 A fitter file is one ``.npz`` (no pickle) with the morphable model (fields prefixed
 ``model/``), the landmark detector (``detector/``: its landmarks, start shape and one
 regressor per stage under ``detector/stageT/``), the cascade (``cascade/``: its
-landmarks and ``cascade/stageT/``) and a ``meta`` JSON string with
-``FITTER_FORMAT_VERSION``, each part's frame, feature parameters and stage kinds, and
-the training config.
+landmarks and ``cascade/stageT/``) and a ``meta`` JSON string: ``FITTER_FORMAT_VERSION``,
+each part's stage kinds, frame and feature parameters, and the fitter's
+:class:`~d3dmm.fit.fitter_meta.FitterMeta` (its start, box corrections, the baselines'
+lambdas, the training report; see :mod:`d3dmm.fit.fitter_meta`).
 """
 
 from __future__ import annotations
@@ -18,23 +19,21 @@ from d3dmm.fit.canonical import check_image
 from d3dmm.fit.cascade import Cascade
 from d3dmm.fit.detector import LandmarkDetector
 from d3dmm.fit.face_detector import corrected_box, default_face_detector
-from d3dmm.fit.features import features_from_params
+from d3dmm.fit.fitter_meta import (FITTER_FORMAT_VERSION, CascadeLayout, DetectorLayout, FitterMeta,
+                                   meta_from_json, meta_to_json)
 from d3dmm.io.fileio import NpzReader, save_npz
 from d3dmm.fit.landmark_fit import cascade_start
-from d3dmm.core.landmarks import N_LANDMARKS
+from d3dmm.core.landmarks import N_LANDMARKS, check_landmarks
 from d3dmm.io.model_io import model_from_arrays, model_to_arrays
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.fit.regressor import regressor_from_arrays
 from d3dmm.fit.result import FitResult
 
-__all__ = ["FITTER_FORMAT_VERSION", "FitResult", "Fitter", "NoFaceError"]
+__all__ = ["FITTER_FORMAT_VERSION", "FitResult", "Fitter", "FitterMeta", "NoFaceError"]
 
 
 class NoFaceError(ValueError):
     """The face detector found no face in the image."""
-
-# 2: stages stored through the regressor interface, feature parameters in the meta.
-FITTER_FORMAT_VERSION = 2
 
 
 class Fitter:
@@ -45,7 +44,10 @@ class Fitter:
     model : MorphableModel
     detector : LandmarkDetector
     cascade : Cascade
-    meta : dict
+    meta : FitterMeta, optional
+        How the cascade starts, the face detectors' box corrections, the baselines' lambdas
+        and the training report; default ``FitterMeta()`` (the cascade starts from the mean
+        shape, no box correction).
     face_detector : object, optional
         Anything with ``detect(image) -> list of d3dmm.fit.face_detector.Face``, best first;
         default :func:`d3dmm.fit.face_detector.default_face_detector` (dlib's when installed,
@@ -53,13 +55,21 @@ class Fitter:
     landmarker : object, optional
         Anything with ``detect(image, box) -> (68, 2)``; default the fitter's own landmark
         detector (see :mod:`d3dmm.fit.landmarker` for dlib's, which suits photographs).
+
+    Notes
+    -----
+    Each ``fit*`` method checks its image once (:func:`d3dmm.fit.canonical.check_image`);
+    a face detector or landmarker with a ``detect_checked`` method of the same arguments
+    (d3dmm's own) then gets it through that, which does not check it again.
     """
 
     def __init__(self, model, detector, cascade, meta=None, face_detector=None, landmarker=None):
         self.model = model
         self.detector = detector
         self.cascade = cascade
-        self.meta = dict(meta or {})
+        if meta is not None and not isinstance(meta, FitterMeta):
+            raise TypeError(f"Fitter meta: expected a FitterMeta, got {type(meta).__name__}")
+        self.meta = meta if meta is not None else FitterMeta()
         self._face_detector = face_detector
         self.landmarker = landmarker or detector
         self._constants = cascade.prepare(model)
@@ -67,14 +77,14 @@ class Fitter:
     # -- fitting ---------------------------------------------------------------
     @property
     def start(self):
-        """How the cascade starts from landmarks, as it was trained: ``{"kind", "sigma_mm"}``
-        (see :func:`d3dmm.fit.landmark_fit.cascade_start`)."""
-        return self.meta.get("start", {"kind": "mean_shape", "sigma_mm": 0.0})
+        """How the cascade starts from landmarks, as it was trained: a
+        :class:`~d3dmm.fit.fitter_meta.CascadeStart` (see :func:`d3dmm.fit.landmark_fit.cascade_start`)."""
+        return self.meta.start
 
     def initial_estimate(self, landmarks):
         """The cascade's start from 2D landmarks: ``(alpha_std (n_shape,), pose)``."""
         start = self.start
-        return cascade_start(self.model, landmarks, self.cascade.n_shape, start["kind"], start["sigma_mm"])
+        return cascade_start(self.model, landmarks, self.cascade.n_shape, start.kind, start.sigma_mm)
 
     def fit(self, image, landmarks=None, box=None):
         """Fit the model to one image.
@@ -96,15 +106,49 @@ class Fitter:
         ------
         NoFaceError
             When no box is given and the face detector finds no face.
+
+        See Also
+        --------
+        fit_from_landmarks, fit_from_box : the same, with the start named.
         """
         image = check_image(image)
         if landmarks is None:
             if box is None:
-                return self.fit_faces(image, max_faces=1)[0][1]
-            landmarks = self.landmarker.detect(image, _checked_box(box, image))
+                return self._fit_faces(image, max_faces=1)[0][1]
+            landmarks = _detect(self.landmarker, image, _checked_box(box, image))
         else:
-            landmarks = _checked_landmarks(landmarks)
+            landmarks = check_landmarks(landmarks, infinite=_INFINITE_LANDMARKS)
         return self._run(image, *self.initial_estimate(landmarks), landmarks)
+
+    def fit_from_landmarks(self, image, landmarks):
+        """Fit the model to one image from 2D landmarks: ``fit(image, landmarks=landmarks)``.
+
+        Parameters
+        ----------
+        image : (H, W) or (H, W, 3) uint8 or float in [0, 1]
+        landmarks : (68, 2) float, px
+            Initial landmarks (NaN where unknown).
+
+        Returns
+        -------
+        FitResult
+        """
+        return self.fit(image, landmarks=landmarks)
+
+    def fit_from_box(self, image, box):
+        """Fit the model to one image from a face box: ``fit(image, box=box)``.
+
+        Parameters
+        ----------
+        image : (H, W) or (H, W, 3) uint8 or float in [0, 1]
+        box : (x0, y0, x1, y1) float, px
+            Face box in the landmarker's convention; the landmarker finds the landmarks in it.
+
+        Returns
+        -------
+        FitResult
+        """
+        return self.fit(image, box=box)
 
     def fit_faces(self, image, max_faces=None):
         """Fit every face the face detector finds, in score order.
@@ -124,19 +168,22 @@ class Fitter:
         ------
         NoFaceError
         """
-        image = check_image(image)
-        faces = self.face_detector.detect(image)
+        return self._fit_faces(check_image(image), max_faces)
+
+    def _fit_faces(self, image, max_faces):
+        """:meth:`fit_faces` of a checked image."""
+        faces = _detect(self.face_detector, image)
         if not faces:
             raise NoFaceError(f"no face found (face detector {getattr(self.face_detector, 'name', '?')})")
         # The fitter's own landmark detector learned tight landmark boxes: a face detector's
         # box is corrected as learned on renders (a landmarker of its own takes it as it is).
         correction = None
         if self.landmarker is self.detector:
-            correction = self.meta.get("box_corrections", {}).get(getattr(self.face_detector, "name", None))
+            correction = self.meta.box_corrections.get(getattr(self.face_detector, "name", None))
         out = []
         for face in faces[:max_faces]:
-            box = face.box if correction is None else corrected_box(face.box, correction)
-            landmarks = self.landmarker.detect(image, box)
+            box = face.box if correction is None else corrected_box(face.box, correction.as_dict())
+            landmarks = _detect(self.landmarker, image, box)
             out.append((face, self._run(image, *self.initial_estimate(landmarks), landmarks)))
         return out
 
@@ -178,7 +225,7 @@ class Fitter:
         start[: min(k, alpha.size)] = alpha[:k] / self.model.std[: min(k, alpha.size)]
         if landmarks is None:
             landmarks = FitResult(alpha, pose, self.model, np.full((N_LANDMARKS, 2), np.nan)).landmarks
-        return self._run(image, start, pose, _checked_landmarks(landmarks))
+        return self._run(image, start, pose, check_landmarks(landmarks, infinite=_INFINITE_LANDMARKS))
 
     def _run(self, image, alpha_std, pose, landmarks):
         c = self.cascade
@@ -189,13 +236,6 @@ class Fitter:
         history_alpha[:, : c.n_shape] = alpha_std * self.model.std[: c.n_shape]
         return FitResult(history_alpha[-1], WeakPerspectivePose.from_vector(history_pose[-1]), self.model, landmarks,
                          history_alpha, history_pose, method="ours")
-
-    def fit_many(self, images, landmarks=None, boxes=None):
-        """Fit several images; ``landmarks`` and ``boxes`` are per-image lists (or None)."""
-        n = len(images)
-        landmarks = [None] * n if landmarks is None else landmarks
-        boxes = [None] * n if boxes is None else boxes
-        return [self.fit(img, lm, bx) for img, lm, bx in zip(images, landmarks, boxes)]
 
     # -- files -------------------------------------------------------------------
     def save(self, path):
@@ -209,54 +249,49 @@ class Fitter:
         arrays["cascade/landmarks"] = c.landmarks
         for t, stage in enumerate(c.stages):
             arrays.update(stage.to_arrays(f"cascade/stage{t}/"))
-        meta = dict(self.meta, format_version=FITTER_FORMAT_VERSION,
-                    detector={"stages": [s.kind for s in d.stages], "size": d.size, "margin": d.margin,
-                              "features": d.features.params()},
-                    cascade={"stages": [s.kind for s in c.stages], "n_shape": c.n_shape, "size": c.size,
-                             "canonical_scale": c.canonical_scale, "features": c.features.params()})
-        arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
+        text = json.dumps(meta_to_json(self.meta, DetectorLayout.of(d), CascadeLayout.of(c)), sort_keys=True)
+        # Parsed as load parses it: a meta that would not read back is refused before writing.
+        meta_from_json(json.loads(text), f"{path} (writing)")
+        arrays["meta"] = np.array(text)
         save_npz(path, arrays)
 
     @classmethod
     def load(cls, path):
-        """Read a fitter file; an unknown format version, a missing field or a stage of the
-        wrong shape is a clear ``ValueError`` naming the file."""
+        """Read a fitter file.
+
+        Raises
+        ------
+        ValueError
+            Naming the file: for a format version this d3dmm does not read, a meta field that
+            does not parse (``"f.npz: meta field 'start.kind': expected one of ..., got ..."``,
+            see :func:`d3dmm.fit.fitter_meta.meta_from_json`), a missing array or a stage of
+            the wrong shape.
+        """
         r = NpzReader(path)
-        meta = r.json("meta")
-        version = meta.get("format_version") if isinstance(meta, dict) else None
-        if version != FITTER_FORMAT_VERSION:
-            raise ValueError(f"{path}: fitter format version {version!r}; this d3dmm reads version "
-                             f"{FITTER_FORMAT_VERSION} (train the fitter again)")
+        meta, dl, cl = meta_from_json(r.json("meta"), str(path))
         model = model_from_arrays(r, prefix="model/")
-        try:
-            dm, cm = meta["detector"], meta["cascade"]
-            det_features = features_from_params(dm["features"], f"{path}: meta detector.features")
-            cas_features = features_from_params(cm["features"], f"{path}: meta cascade.features")
-            indices = r.get("detector/indices", kind="iu", shape=(None,))
-            n_det = len(indices)
-            detector = LandmarkDetector(
-                indices, r.get("detector/mean_shape", kind="f", shape=(n_det, 2)),
-                [regressor_from_arrays(kind, r, f"detector/stage{t}/", n_det * det_features.dim, 2 * n_det)
-                 for t, kind in enumerate(dm["stages"])],
-                int(dm["size"]), int(dm["margin"]), det_features,
-            )
-            landmarks = r.get("cascade/landmarks", kind="iu", shape=(None,))
-            n_shape = int(cm["n_shape"])
-            stages = [regressor_from_arrays(kind, r, f"cascade/stage{t}/", len(landmarks) * (cas_features.dim + 2),
-                                            n_shape + 6) for t, kind in enumerate(cm["stages"])]
-            cascade = Cascade(n_shape, landmarks, stages, int(cm["size"]), float(cm["canonical_scale"]), cas_features)
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{path}: meta lacks or mistypes {exc}") from None
+        indices = r.get("detector/indices", kind="iu", shape=(None,))
+        n_det = len(indices)
+        detector = LandmarkDetector(
+            indices, r.get("detector/mean_shape", kind="f", shape=(n_det, 2)),
+            [regressor_from_arrays(kind, r, f"detector/stage{t}/", n_det * dl.features.dim, 2 * n_det)
+             for t, kind in enumerate(dl.stages)],
+            dl.size, dl.margin, dl.features,
+        )
+        landmarks = r.get("cascade/landmarks", kind="iu", shape=(None,))
+        stages = [regressor_from_arrays(kind, r, f"cascade/stage{t}/", len(landmarks) * (cl.features.dim + 2),
+                                        cl.n_shape + 6) for t, kind in enumerate(cl.stages)]
+        cascade = Cascade(cl.n_shape, landmarks, stages, cl.size, cl.canonical_scale, cl.features)
         return cls(model, detector, cascade, meta)
 
 
-def _checked_landmarks(landmarks):
-    landmarks = np.asarray(landmarks, dtype=float)
-    if landmarks.shape != (N_LANDMARKS, 2):
-        raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
-    if np.isinf(landmarks).any():
-        raise ValueError("landmarks: infinite values (use NaN for unknown)")
-    return landmarks
+_INFINITE_LANDMARKS = "infinite values (use NaN for unknown)"
+
+
+def _detect(part, image, *args):
+    """``part.detect(image, *args)`` for an image already through ``check_image``: d3dmm's own
+    face detectors and landmarkers take it as it is (``detect_checked``), any other its ``detect``."""
+    return getattr(part, "detect_checked", part.detect)(image, *args)
 
 
 # A face box must be at least this many pixels a side (the landmarker's features need it)

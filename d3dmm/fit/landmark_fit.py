@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from d3dmm.fit.posefit import fit_pose
+from d3dmm.core.landmarks import check_landmarks
+from d3dmm.fit.posefit import fit_pose, projection_jacobian
+from d3dmm.optim.gauss_newton import GaussianPrior, Residuals, RotationBlock, State, solve
 
 
 def _usable(model, landmarks):
-    landmarks = np.asarray(landmarks, dtype=float)
-    if landmarks.shape != (68, 2):
-        raise ValueError(f"landmarks: expected shape (68, 2), got {landmarks.shape}")
+    landmarks = check_landmarks(landmarks)
     use = model.defined_landmarks
     use = use[np.isfinite(landmarks[use]).all(axis=1)]
     if len(use) < 4:
@@ -62,7 +62,7 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     pose : WeakPerspectivePose
     """
     from d3dmm.core.pose import WeakPerspectivePose
-    from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+    from d3dmm.core.rotation import matrix_to_rotvec
 
     landmarks, use = _usable(model, landmarks)
     k = model.n_components if n_components is None else min(n_components, model.n_components)
@@ -73,8 +73,6 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     prior = lam / model.variances[:k]
     if pose is None:
         pose = fit_pose(mean, target)
-    log_s, rot, t = pose.log_scale, pose.rotation, np.array([pose.tx, pose.ty])
-    alpha = np.zeros(k)
     if contour is not None:
         from d3dmm.core.contour import outline_vertices
 
@@ -85,7 +83,10 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         local_basis = local.basis.reshape(-1, 3, k)
         contour = {i: np.searchsorted(every, c) for i, c in contour.items()}  # indices into `every`
         mean, basis = mean.copy(), basis.copy()
-    for _ in range(iterations):
+
+    def residuals(state):
+        # Parameters (alpha, log s, rotation vector, t), the rotation applied on the left.
+        alpha, log_s, rot, t = state.x[:k], state.x[k], state.rotation, state.x[k + 4 :]
         if contour:
             # The jaw's vertices follow the outline of the current shape at the current pose.
             shape = local.mean + local_basis @ alpha
@@ -95,52 +96,15 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         s = np.exp(log_s)
         x = (mean + basis @ alpha) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
-        j = projection_jacobian(x, s, rot, basis).reshape(-1, k + 6)
-        h = j.T @ j
-        h[np.arange(k), np.arange(k)] += prior
-        g = j.T @ r
-        g[:k] -= prior * alpha
-        step = np.linalg.solve(h, g)
-        alpha = alpha + step[:k]
-        log_s += step[k]
-        rot = rotvec_to_matrix(step[k + 1 : k + 4]) @ rot
-        t = t + step[k + 4 :]
-        if np.abs(step).max() < 1e-10:
-            break
+        return Residuals(r, projection_jacobian(x, s, rot, basis).reshape(-1, k + 6))
+
+    start = State(np.concatenate([np.zeros(k), [pose.log_scale, 0.0, 0.0, 0.0, pose.tx, pose.ty]]), pose.rotation)
+    fit = solve(residuals, start, rotation=RotationBlock(k + 1), iterations=iterations, tol=1e-10,
+                prior=GaussianPrior(np.concatenate([prior, np.zeros(6)])))
     full = np.zeros(model.n_components)
-    full[:k] = alpha
-    return full, WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]), 0.0)
-
-
-def projection_jacobian(x, scale, rotation, basis):
-    """d(image position)/d(shape coefficients, log scale, rotation vector, translation).
-
-    For the pose update ``R <- exp([w]) R`` of a weak-perspective projection ``s (R v)[:2] + t``.
-
-    Parameters
-    ----------
-    x : (m, 3) float, mm
-        The points rotated, ``v @ R.T``.
-    scale : float, px/mm
-    rotation : (3, 3) float
-    basis : (m, 3, k) float
-        The points' shape basis (mm per coefficient).
-
-    Returns
-    -------
-    (m, 2, k + 6) float
-        Filled in place (this runs at every fit's start: no temporaries).
-    """
-    m, k = len(x), basis.shape[2]
-    j = np.zeros((m, 2, k + 6))
-    np.matmul(rotation[:2], basis, out=j[:, :, :k])  # (2, 3) @ (m, 3, k)
-    j[:, :, :k] *= scale
-    sx = scale * x
-    j[:, 0, k], j[:, 1, k] = sx[:, 0], sx[:, 1]
-    j[:, 0, k + 2], j[:, 0, k + 3] = sx[:, 2], -sx[:, 1]
-    j[:, 1, k + 1], j[:, 1, k + 3] = -sx[:, 2], sx[:, 0]
-    j[:, 0, k + 4], j[:, 1, k + 5] = 1.0, 1.0
-    return j
+    full[:k] = fit.x[:k]
+    log_s, t = fit.x[k], fit.x[k + 4 :]
+    return full, WeakPerspectivePose(float(log_s), matrix_to_rotvec(fit.rotation), float(t[0]), float(t[1]), 0.0)
 
 
 START_KINDS = ("landmark_fit", "landmark_contour_fit", "mean_shape")

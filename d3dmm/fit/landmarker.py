@@ -1,18 +1,21 @@
 """Landmarkers: 2D iBUG 68-point landmarks in a face box, a swappable part of a fitter.
 
 A landmarker has ``name`` and ``detect(image, box) -> (68, 2)`` px (NaN for points it
-does not give). The fitter's own supervised-descent detector, trained on renders with
-tight landmark boxes, is one (``ours``: :class:`d3dmm.fit.detector.LandmarkDetector`); dlib's
-68-point shape predictor, trained on 300-W photographs with dlib's own face boxes, is
-the other (``dlib``: the ``photos`` extra, with the model file from the
-``face-recognition-models`` package; that model's training data, iBUG 300-W, is licensed
-for non-commercial research only). :func:`default_landmarker` takes dlib's when installed.
+does not give); d3dmm's own also have ``detect_checked(image, box)``, the same for an image
+already through :func:`~d3dmm.fit.canonical.check_image`. The fitter's own
+supervised-descent detector, trained on renders with tight landmark boxes, is one
+(``ours``: :class:`d3dmm.fit.detector.LandmarkDetector`); dlib's 68-point shape
+predictor, trained on 300-W photographs with dlib's own face boxes, is the other
+(``dlib``: the ``photos`` extra, with the model file from the ``face-recognition-models``
+package; that model's training data, iBUG 300-W, is licensed for non-commercial
+research only). :func:`default_landmarker` takes dlib's when installed.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from d3dmm.fit.canonical import check_image
 from d3dmm.fit.face_detector import dlib_pixels
 from d3dmm.core.landmarks import N_LANDMARKS
 
@@ -36,6 +39,10 @@ class DlibLandmarker:
 
     def detect(self, image, box):
         """Landmarks ``(68, 2)`` px in ``image`` for a face ``box`` (x0, y0, x1, y1) px."""
+        return self.detect_checked(check_image(image), box)
+
+    def detect_checked(self, image, box):
+        """:meth:`detect` of an image already through :func:`~d3dmm.fit.canonical.check_image`."""
         x0, y0, x1, y1 = (int(round(v)) for v in box)
         shape = self._predictor(dlib_pixels(image), self._rect(x0, y0, x1 - 1, y1 - 1))
         out = np.array([[p.x, p.y] for p in shape.parts()], dtype=float)

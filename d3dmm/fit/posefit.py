@@ -1,11 +1,13 @@
-"""Weak-perspective pose from 2D landmarks, for a given 3D shape."""
+"""Weak-perspective pose from 2D landmarks, for a given 3D shape, and the projection's Jacobian
+(shared by every Gauss-Newton fit to image positions)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.core.rotation import matrix_to_rotvec
+from d3dmm.optim.gauss_newton import Residuals, RotationBlock, State, solve
 
 
 def _initial(points3d, points2d):
@@ -45,23 +47,51 @@ def fit_pose(points3d, points2d, weights=None, iterations=4):
         raise ValueError("fit_pose: non-finite points")
     w = np.ones(len(points3d)) if weights is None else np.asarray(weights, dtype=float)
     s, rot, t = _initial(points3d, points2d)
-    log_s = np.log(max(s, 1e-12))
     sw = np.sqrt(np.repeat(w, 2))[:, None]
-    # Rows alternate u, v; d pred / d (log s, omega, t) with the rotation applied on the left
-    # (R <- exp(omega) R): u = [s x0, 0, s x2, -s x1, 1, 0], v = [s x1, -s x2, 0, s x0, 0, 1].
-    j = np.zeros((len(points3d), 2, 6))
-    j[:, 0, 4] = 1.0
-    j[:, 1, 5] = 1.0
-    for _ in range(iterations):
-        sx = np.exp(log_s) * (points3d @ rot.T)  # (L, 3)
-        r = (points2d - sx[:, :2] - t).reshape(-1)
-        j[:, 0, 0], j[:, 0, 2], j[:, 0, 3] = sx[:, 0], sx[:, 2], -sx[:, 1]
-        j[:, 1, 0], j[:, 1, 1], j[:, 1, 3] = sx[:, 1], -sx[:, 2], sx[:, 0]
-        jw = j.reshape(-1, 6) * sw
-        step = np.linalg.solve(jw.T @ jw, jw.T @ (r * sw[:, 0]))
-        log_s += step[0]
-        rot = rotvec_to_matrix(step[1:4]) @ rot
-        t = t + step[4:6]
-        if np.abs(step).max() < 1e-9:
-            break
-    return WeakPerspectivePose(float(log_s), matrix_to_rotvec(rot), float(t[0]), float(t[1]), 0.0)
+    basis = np.zeros((len(points3d), 3, 0))  # no shape parameters: the Jacobian's pose columns only
+
+    def residuals(state):
+        # Parameters (log s, rotation vector, t), the rotation applied on the left (R <- exp(w) R).
+        log_s, rot, t = state.x[0], state.rotation, state.x[4:6]
+        x = points3d @ rot.T
+        scale = np.exp(log_s)
+        r = (points2d - scale * x[:, :2] - t).reshape(-1)
+        j = projection_jacobian(x, scale, rot, basis).reshape(-1, 6)
+        return Residuals(r * sw[:, 0], j * sw)  # square-root weights on both
+
+    start = State(np.array([np.log(max(s, 1e-12)), 0.0, 0.0, 0.0, t[0], t[1]]), rot)
+    fit = solve(residuals, start, rotation=RotationBlock(1), iterations=iterations, tol=1e-9)
+    log_s, t = fit.x[0], fit.x[4:6]
+    return WeakPerspectivePose(float(log_s), matrix_to_rotvec(fit.rotation), float(t[0]), float(t[1]), 0.0)
+
+
+def projection_jacobian(x, scale, rotation, basis):
+    """d(image position)/d(shape coefficients, log scale, rotation vector, translation).
+
+    For the pose update ``R <- exp([w]) R`` of a weak-perspective projection ``s (R v)[:2] + t``.
+
+    Parameters
+    ----------
+    x : (m, 3) float, mm
+        The points rotated, ``v @ R.T``.
+    scale : float, px/mm
+    rotation : (3, 3) float
+    basis : (m, 3, k) float
+        The points' shape basis (mm per coefficient); ``k = 0`` for the pose alone.
+
+    Returns
+    -------
+    (m, 2, k + 6) float
+        Filled in place (this runs at every fit's start: no temporaries).
+    """
+    m, k = len(x), basis.shape[2]
+    j = np.zeros((m, 2, k + 6))
+    if k:
+        np.matmul(rotation[:2], basis, out=j[:, :, :k])  # (2, 3) @ (m, 3, k)
+        j[:, :, :k] *= scale
+    sx = scale * x
+    j[:, 0, k], j[:, 1, k] = sx[:, 0], sx[:, 1]
+    j[:, 0, k + 2], j[:, 0, k + 3] = sx[:, 2], -sx[:, 1]
+    j[:, 1, k + 1], j[:, 1, k + 3] = -sx[:, 2], sx[:, 0]
+    j[:, 0, k + 4], j[:, 1, k + 5] = 1.0, 1.0
+    return j

@@ -43,6 +43,10 @@ class LinearRegressor:
         """(m,) or (n, m) float: the update for features ``x`` (d,) or (n, d)."""
         return np.asarray(x).astype(self.w.dtype, copy=False) @ self.w + self.b
 
+    def masked(self, keep):
+        """The regressor that updates only the outputs ``keep`` (m,) bool: the others' update is 0."""
+        return LinearRegressor(np.where(keep, self.w, 0.0).astype(self.w.dtype), np.where(keep, self.b, 0.0))
+
     def to_arrays(self, prefix):
         """The fields that store this stage, names prefixed."""
         return {prefix + "w": self.w, prefix + "b": self.b}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from d3dmm.core.landmarks import N_LANDMARKS
+from d3dmm.core.landmarks import N_LANDMARKS, check_landmarks
 from d3dmm.core.pose import WeakPerspectivePose
 
 
@@ -57,9 +57,7 @@ class FitResult:
             raise ValueError(f"fit result alpha: {given.size} coefficients, the model has {alpha.size}")
         alpha[: given.size] = given
         self.alpha = alpha
-        self.initial_landmarks = np.asarray(self.initial_landmarks, dtype=float)
-        if self.initial_landmarks.shape != (N_LANDMARKS, 2):
-            raise ValueError(f"fit result initial_landmarks: expected shape (68, 2), got {self.initial_landmarks.shape}")
+        self.initial_landmarks = check_landmarks(self.initial_landmarks, "fit result initial_landmarks")
         if (self.history_alpha is None) != (self.history_pose is None):
             raise ValueError("fit result: history_alpha and history_pose go together")
         if self.history_alpha is not None:

@@ -106,6 +106,36 @@ def write_text(path, text):
         tmp.write_text(text)
 
 
+def check_format_version(path, found, readable, kind, field="field 'format_version' is", advice=""):
+    """Refuse a file written in a format version this d3dmm does not read, naming the file.
+
+    The message is ``"{path}: {field} {found!r}; this d3dmm reads {kind} {readable}{advice}"``,
+    several readable versions joined by ``", "``.
+
+    Parameters
+    ----------
+    path : str or Path
+    found : object
+        The file's version: an int to be read (a JSON meta may hold anything, or nothing).
+    readable : int or tuple of int
+        The version(s) this d3dmm reads.
+    kind : str
+        What is read, e.g. ``"sample format"``.
+    field : str
+        Where the file's version was found.
+    advice : str
+        Appended to the message.
+
+    Raises
+    ------
+    ValueError
+    """
+    readable = (readable,) if isinstance(readable, int) else tuple(readable)
+    # type(): True and 2.0 compare equal to 1 and 2 but are no version number.
+    if type(found) is not int or found not in readable:
+        raise ValueError(f"{path}: {field} {found!r}; this d3dmm reads {kind} {', '.join(map(str, readable))}{advice}")
+
+
 class NpzReader:
     """Checked access to the fields of one ``.npz`` file, read on open.
 
@@ -159,6 +189,17 @@ class NpzReader:
         if finite and value.dtype.kind == "f" and not np.all(np.isfinite(value)):
             raise ValueError(f"{self.path}: field {name!r} has non-finite values")
         return value
+
+    def version(self, readable, kind, name="format_version", *, path=None, quote=True):
+        """The 0-d integer field ``name``, checked to be a ``readable`` version (:func:`check_format_version`).
+
+        ``path`` names the file in the message (default this reader's path); ``quote``
+        puts the field's name in quotes there.
+        """
+        found = int(self.get(name, kind="iu", shape=()))
+        field = f"field {name!r} is" if quote else f"field {name} is"
+        check_format_version(self.path if path is None else path, found, readable, kind, field)
+        return found
 
     def json(self, name, optional=False):
         """Return a JSON object stored as a 0-d string field."""

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from d3dmm.io.fileio import atomic_path
-from d3dmm.core.landmarks import N_LANDMARKS
+from d3dmm.core.landmarks import N_LANDMARKS, check_landmarks
 from d3dmm.io.sample import Sample
 
 INVALID = -999999.0
@@ -155,10 +155,7 @@ def read_frgc_sample(abs_path, image_path, landmarks=None, identity=None):
             landmarks = read_pts(landmarks)
         else:
             src = "landmarks"
-        landmarks = np.asarray(landmarks, dtype=float)
-        if landmarks.shape != (N_LANDMARKS, 2):
-            raise ValueError(f"{src}: expected 68 landmarks, got shape {landmarks.shape}")
-        lm[:] = landmarks
+        lm[:] = check_landmarks(landmarks, src, wrong_shape="expected 68 landmarks, got shape")
     sample = Sample(
         image=image, points=points, landmarks=lm, landmarks_visible=np.isfinite(lm[:, 0]),
         identity=identity or identity_from_name(abs_path), pixels_per_mm=estimate_pixels_per_mm(points),

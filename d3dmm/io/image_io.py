@@ -49,7 +49,7 @@ def check_image_file(path, max_pixels=MAX_PIXELS):
     return w, h
 
 
-def read_image(path, max_pixels=MAX_PIXELS):
+def read_image(path, max_pixels=MAX_PIXELS, checked=False):
     """Read an image file for fitting.
 
     Parameters
@@ -57,6 +57,9 @@ def read_image(path, max_pixels=MAX_PIXELS):
     path : str or Path
     max_pixels : int
         Refuse images declaring more pixels than this (checked from the header).
+    checked : bool
+        The file's header already passed :func:`check_image_file` with this ``max_pixels``,
+        which is then not read for it again.
 
     Returns
     -------
@@ -70,7 +73,8 @@ def read_image(path, max_pixels=MAX_PIXELS):
     from PIL import Image, ImageOps
 
     path = Path(path)
-    check_image_file(path, max_pixels)
+    if not checked:
+        check_image_file(path, max_pixels)
     previous = Image.MAX_IMAGE_PIXELS
     Image.MAX_IMAGE_PIXELS = None  # our own limit, checked from the header above
     try:

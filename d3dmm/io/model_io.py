@@ -76,11 +76,7 @@ def load_model_npz(path):
 
 def model_from_arrays(r, prefix=""):
     """Build a model from the checked fields of an open ``NpzReader`` (names may be prefixed)."""
-    version = int(r.get(prefix + "format_version", kind="iu", shape=()))
-    if version != MODEL_FORMAT_VERSION:
-        raise ValueError(
-            f"{r.path}: field {prefix}format_version is {version}; this d3dmm reads model format {MODEL_FORMAT_VERSION}"
-        )
+    r.version(MODEL_FORMAT_VERSION, "model format", prefix + "format_version", quote=False)
     mean = r.get(prefix + "mean", kind="f", shape=(None, 3), finite=True)
     n = mean.shape[0]
     basis = r.get(prefix + "basis", kind="f", shape=(3 * n, None), finite=True)

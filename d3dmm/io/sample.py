@@ -144,9 +144,7 @@ def load_image_and_landmarks(path):
         Naming the file and field, as :func:`load_sample`.
     """
     r = NpzReader(path, fields=("format_version", "image", "landmarks", "identity"))
-    version = int(r.get("format_version", kind="iu", shape=()))
-    if version != SAMPLE_FORMAT_VERSION:
-        raise ValueError(f"{path}: field 'format_version' is {version}; this d3dmm reads sample format {SAMPLE_FORMAT_VERSION}")
+    r.version(SAMPLE_FORMAT_VERSION, "sample format", path=path)
     image = r.get("image", kind="u")
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
         raise ValueError(f"{path}: field 'image' must be (H, W) or (H, W, 3) uint8, got {image.dtype} {image.shape}")
@@ -166,9 +164,7 @@ def load_sample(path):
         that disagrees with ``points``, no valid pixel, an unknown format version.
     """
     r = NpzReader(path)
-    version = int(r.get("format_version", kind="iu", shape=()))
-    if version != SAMPLE_FORMAT_VERSION:
-        raise ValueError(f"{path}: field 'format_version' is {version}; this d3dmm reads sample format {SAMPLE_FORMAT_VERSION}")
+    r.version(SAMPLE_FORMAT_VERSION, "sample format", path=path)
     image = r.get("image", kind="u")
     points = r.get("points", kind="f", shape=image.shape[:2] + (3,))
     depth = r.get("depth", kind="f", shape=image.shape[:2])

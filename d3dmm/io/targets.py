@@ -49,9 +49,7 @@ def save_target(target, path):
 def load_target(path):
     """Read a target file; a bad file is a ``ValueError`` naming it and the field."""
     r = NpzReader(path)
-    version = int(r.get("format_version", kind="iu", shape=()))
-    if version != TARGET_FORMAT_VERSION:
-        raise ValueError(f"{path}: field 'format_version' is {version}; this d3dmm reads target format {TARGET_FORMAT_VERSION}")
+    r.version(TARGET_FORMAT_VERSION, "target format", path=path)
     vertices = r.get("vertices", kind="f", shape=(None, 3), finite=True)
     return Target(
         vertices=vertices,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from d3dmm._open3d import open3d
+from d3dmm.core.mesh import vertex_normals
 
 # Casting from well in front of the surface keeps hits exact; coordinates are
 # shifted near zero first because open3d works in float32.
@@ -146,18 +147,6 @@ def interpolate(weights, triangles, values):
     out += np.take(values, triangles[:, 1], axis=0) * weights[:, 1:2]
     out += np.take(values, triangles[:, 2], axis=0) * weights[:, 2:3]
     return out
-
-
-def vertex_normals(vertices, triangles):
-    """Area-weighted unit vertex normals, ``(n, 3)``, by the right-hand rule."""
-    v = np.asarray(vertices, dtype=float)
-    t = np.asarray(triangles)
-    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    # bincount accumulates many times faster than np.add.at.
-    corners = t.reshape(-1)
-    out = np.stack([np.bincount(corners, np.repeat(face[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return out / np.where(norm > 0, norm, 1.0)
 
 
 class MeshRenderer:

@@ -47,7 +47,7 @@ class TrainingSet:
         Image, true 2D landmarks and identity per training sample.
     targets : list of ((k,) float mm, WeakPerspectivePose)
         The registration targets (or the synthetic ground truth) of ``images``.
-    config : d3dmm.config.Config
+    config : d3dmm.training.config.Config
     detector : d3dmm.fit.detector.LandmarkDetector
         The landmark detector learned from ``images`` (it gives every method's start).
     detector_report : dict
@@ -128,8 +128,10 @@ class RegularisedMethod(FittingMethod):
 
     ``fit`` takes the value of ``[evaluation] <grid>`` whose fits of the training set's
     selection samples have the lowest mean face RMSE (``lambda_``, every value's score in
-    ``lambda_scores_``); without a training set, ``from_fitter`` takes the fitter file's
-    ``<name>_lambda`` or the middle of the grid. A subclass sets ``grid`` and implements
+    ``lambda_scores_``); without a training set, ``from_fitter`` takes the lambda chosen so
+    on the fitter's training set (its metadata's ``lambdas[name]``, written by ``d3dmm
+    train``), or the middle of the grid for a fitter that records none (``lambda_scores_``
+    None either way). A subclass sets ``grid`` and implements
     ``fit_with(landmarks, image_shape, value) -> (alpha, pose)``.
     """
 
@@ -145,7 +147,7 @@ class RegularisedMethod(FittingMethod):
 
     def from_fitter(self, fitter):
         grid = getattr(self.config.evaluation, self.grid)
-        self.lambda_ = float(fitter.meta.get(f"{self.name}_lambda", grid[len(grid) // 2]))
+        self.lambda_ = float(fitter.meta.lambdas.get(self.name, grid[len(grid) // 2]))
         self.lambda_scores_ = None
         return self
 

@@ -69,14 +69,14 @@ class CascadeMffMethod(MffMethod):
     def prior_sigma(self):
         """The cascade's held-out error per shape coefficient, in standard deviations, at most 1.
 
-        From its training report (the last stage's ``held_out_rms``); with ``[mff]
-        cascade_prior`` off, or a fitter trained before the report had it, None.
+        From its training report (the last stage's ``held_out_rms``,
+        :meth:`d3dmm.fit.fitter_meta.FitterMeta.held_out_rms`); None with ``[mff]
+        cascade_prior`` off, or for a fitter whose report does not hold it.
         """
         if not self.config.mff.cascade_prior:
             return None
         fitter = self.cascade_.fitter_
-        errors = fitter.meta.get("training", {}).get("cascade_stage_errors") or [{}]
-        rms = errors[-1].get("held_out_rms")
+        rms = fitter.meta.held_out_rms()
         if rms is None:
             return None
         # At most the model's own spread; at least 1e-3, so the precision stays finite.

@@ -8,6 +8,7 @@ registered method that can run here.
 
 from __future__ import annotations
 
+from .base import RegularisedMethod
 from .eos import EosMethod
 from .landmark import LandmarkMethod
 from .landmark_contour import LandmarkContourMethod
@@ -41,6 +42,14 @@ def methods_of(rows):
     """The method names scored in per-sample records (``results.json`` ``samples``; a slow
     method in some of them only), in registry order."""
     return ordered({k for row in rows for k, v in row.items() if isinstance(v, dict) and "face" in v})
+
+
+def regularised_methods(names):
+    """The classes of ``names`` (every registered method when empty) that choose a
+    regularisation weight (:class:`~d3dmm.training.methods.base.RegularisedMethod`) and can
+    run here; unknown names are left out (:func:`resolve` checks them)."""
+    return [REGISTRY[n] for n in (names or REGISTRY) if n in REGISTRY and issubclass(REGISTRY[n], RegularisedMethod)
+            and REGISTRY[n].unavailable() is None]
 
 
 def resolve(names, have_targets=True, where="[evaluation] methods"):

@@ -1,0 +1,56 @@
+"""``[registration]``: the settings of non-rigid ICP with a 3DMM prior (read by this package)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from d3dmm.config import check_positive, check_within
+
+
+@dataclass
+class RegistrationConfig:
+    """``[registration]``: non-rigid ICP with a 3DMM prior (``registration`` package)."""
+
+    prior: bool = True  # fill rejected/missing correspondences from a fitted 3DMM (false: plain NICP)
+    prior_components: int = 120  # shape components of the in-loop 3DMM fits (at most the model's)
+    landmark_lambda_mm2: float = 9.0  # prior weight of the landmark-only fit (landmark noise variance)
+    prior_fit_iterations: int = 1  # Gauss-Newton steps of the in-loop 3DMM fit per NICP step
+    fit_lambda_mm2: float = 3.0  # prior weight of the fits to correspondences
+    initial_fits: int = 2  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
+    stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.5])  # NICP stiffness per level
+    landmark_weight: list = field(default_factory=lambda: [1.5, 0.5, 0.0])  # landmark weight per level
+    iterations_per_level: int = 2
+    shared_preconditioner: bool = True  # precondition CG with one factor per template (else one per scan)
+    refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
+    cg_tolerance: float = 1e-3  # relative residual at which a step's conjugate gradients stop
+    fill_weight: float = 1.0  # weight of a model-filled target relative to an observed one
+    fill_along_normal: bool = False  # a filled vertex moves to the fitted surface along its normal only (else to its fitted place)
+    max_distance_mm: float = 10.0  # reject matches farther than this
+    max_normal_angle_deg: float = 45.0  # reject matches whose normals differ more
+    border_px: int = 2  # scan pixels this close to a hole or the outline are border
+    point_to_plane: bool = True  # pull vertices onto the scan's tangent plane (no sliding along it)
+    fit_point_to_plane: bool = True  # 3DMM fits to the scan count residuals along its normal
+    fit_tangent_weight: float = 0.01  # ... and along the surface times this weight
+    fit_landmark_weight: float = 10.0  # weight of each lifted landmark in those fits (per scan match: 1)
+    # ... for landmarks annotated as people do: a few mm off their vertices, weighed as
+    # heavily as exact ones they pull the fit away from the scan (scale runs off, 2-5x).
+    annotated_landmark_weight: float = 1.0
+    target_components: int = 0  # components of the equation-16 target fit (0: all)
+    target_lambda_mm2: float = 0.1  # prior weight of the target fit
+
+    def validate(self, where):
+        if len(self.stiffness) == 0 or len(self.stiffness) != len(self.landmark_weight):
+            raise ValueError(f"{where} stiffness and landmark_weight: expected lists of the same non-zero length, "
+                             f"got {len(self.stiffness)} and {len(self.landmark_weight)}")
+        for key in ("prior_components", "iterations_per_level", "prior_fit_iterations", "max_distance_mm", "max_normal_angle_deg",
+                    "cg_tolerance"):
+            check_positive(where, key, getattr(self, key))
+        for key in ("landmark_lambda_mm2", "fit_lambda_mm2", "fill_weight", "target_lambda_mm2", "border_px",
+                    "initial_fits", "target_components", "fit_tangent_weight", "fit_landmark_weight",
+                    "annotated_landmark_weight"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
+        if any(a <= 0 for a in self.stiffness):
+            raise ValueError(f"{where} stiffness: expected positive values, got {self.stiffness}")
+        check_within(where, "max_normal_angle_deg", self.max_normal_angle_deg, 0.0, 180.0)
+        check_within(where, "cg_tolerance", self.cg_tolerance, 0.0, 1.0)

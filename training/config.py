@@ -1,0 +1,217 @@
+"""The whole TOML configuration: the sections read by training, and the one strict reader of a file.
+
+``[data]``, ``[cascade]``, ``[evaluation]`` and ``[mff]`` are defined here, ``[model]`` in
+``d3dmm.config`` and ``[registration]`` in ``d3dmm.registration.config``; :class:`Config` holds
+all six, and :func:`load_config` reads a file strictly (see ``d3dmm.config.read_sections``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from d3dmm.config import ModelConfig, check_positive, check_within, read_sections, read_toml
+from d3dmm.registration.config import RegistrationConfig
+
+DEFECT_LEVELS = ("none", "typical", "hard")
+LANDMARK_CONVENTIONS = ("vertices", "annotated")
+
+
+# The documented range of each numeric [data] key that has one.
+_DATA_RANGES = {"height": (64, 8192), "width": (64, 8192), "pixels_per_mm": (0.05, 20.0), "scale_jitter": (0.0, 0.5),
+                "yaw_deg": (0.0, 90.0), "pitch_deg": (0.0, 90.0), "roll_deg": (0.0, 180.0),
+                "annotator_jitter": (0.0, 0.5), "annotator_bias": (0.0, 0.5), "specular": (0.0, 1.0),
+                "albedo_detail": (0.0, 0.5)}
+
+
+@dataclass
+class DataConfig:
+    """``[data]``: the synthetic data set."""
+
+    identities: int = 20
+    samples_per_identity: int = 3
+    seed: int = 0
+    height: int = 480
+    width: int = 640
+    pixels_per_mm: float = 1.8
+    scale_jitter: float = 0.08  # relative spread of the per-sample scale
+    yaw_deg: float = 30.0  # poses are uniform within +- these
+    pitch_deg: float = 15.0
+    roll_deg: float = 10.0
+    depth_noise_mm: float = 0.3
+    defects: str = "typical"  # "none", "typical" (5-30% of face pixels invalid) or "hard" (30-40%)
+    detail_mm: float = 0.45  # RMS of the fine detail the model cannot express
+    # "annotated": as people annotate (training/annotation.py): the jaw on the face's visible
+    # outline, the brows on the eyebrow's upper edge, the nose bridge on the ridge as seen, plus
+    # the annotator's error; "vertices": each landmark is its model vertex projected.
+    landmarks: str = "annotated"
+    # "annotated": the annotator's random error per point and image, and systematic offset per
+    # point (one per data set), standard deviations in outer-eye-corner distances (our choice).
+    annotator_jitter: float = 0.015
+    annotator_bias: float = 0.02
+    # What a matte, shadowless world spares an analysis-by-synthesis fitter: highlights
+    # (strength; 0: none), cast shadows, and albedo detail the albedo model cannot express
+    # (relative RMS of a fine texture, and per-person eyebrow height and thickness; 0: none).
+    specular: float = 0.25
+    shadows: bool = True
+    albedo_detail: float = 0.04
+    previews: bool = False
+    compress: bool = False  # zip-compress sample files (smaller, slower)
+
+    def validate(self, where):
+        for key in ("identities", "samples_per_identity", "height", "width"):
+            check_positive(where, key, getattr(self, key))
+        if self.height < 64 or self.width < 64:
+            raise ValueError(f"{where} height/width: expected at least 64 px, got {self.height}x{self.width}")
+        check_positive(where, "pixels_per_mm", self.pixels_per_mm)
+        for key in ("scale_jitter", "yaw_deg", "pitch_deg", "roll_deg", "depth_noise_mm", "detail_mm"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
+        for key, (low, high) in _DATA_RANGES.items():
+            check_within(where, key, getattr(self, key), low, high)
+        if self.landmarks not in LANDMARK_CONVENTIONS:
+            raise ValueError(f"{where} landmarks: expected one of {', '.join(LANDMARK_CONVENTIONS)}, got {self.landmarks!r}")
+        if self.defects not in DEFECT_LEVELS:
+            raise ValueError(f"{where} defects: expected one of {DEFECT_LEVELS}, got {self.defects!r}")
+
+
+@dataclass
+class CascadeConfig:
+    """``[cascade]``: the landmark detector and the discriminative cascade."""
+
+    stages: int = 5  # at most; training stops when a stage helps held-out faces by less than min_improvement
+    shape_components: int = 20  # shape coefficients regressed (standard deviations)
+    # The cascade's start: the landmark fit's shape and pose with the jaw on the model's outline
+    # (for landmarks annotated as people do), "landmark_fit" (fixed vertices) or "mean_shape".
+    start: str = "landmark_contour_fit"
+    start_sigma_mm: float = 6.0  # landmark noise on the face (mm) that weighs the start's shape prior (annotated: biased)
+    augmentations: int = 5  # disturbed face boxes (initialisations) per training image
+    box_scale: float = 0.1  # boxes are scaled by up to +- this
+    box_shift: float = 0.1  # and shifted by up to +- this of their size
+    min_improvement: float = 0.01
+    held_out_fraction: float = 0.2  # identities that choose lambda and stop the cascade
+    lambdas: list = field(default_factory=lambda: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0])
+    features: str = "hog"  # a kind of d3dmm.fit.features.FEATURES: "hog", or "patches" (raw intensity cells)
+    updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
+    per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
+    photometric: bool = False  # disturb the cascade's training images as photos differ from renders
+    detector_stages: int = 4
+    detector_perturbations: int = 4
+    min_identities: int = 5  # training refuses fewer (the held-out identities choose lambda and the stop)
+    min_samples: int = 10
+    seed: int = 0
+
+    def validate(self, where):
+        for key in ("stages", "shape_components", "augmentations", "detector_stages", "detector_perturbations",
+                    "min_identities", "min_samples"):
+            check_positive(where, key, getattr(self, key))
+        from d3dmm.fit.landmark_fit import START_KINDS
+
+        if self.start not in START_KINDS:
+            raise ValueError(f"{where} start: expected one of {', '.join(START_KINDS)}, got {self.start!r}")
+        if not self.start_sigma_mm > 0:
+            raise ValueError(f"{where} start_sigma_mm: expected a value > 0, got {self.start_sigma_mm}")
+        if not 0 < self.held_out_fraction < 1:
+            raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
+        if not self.lambdas or any(v <= 0 for v in self.lambdas):
+            raise ValueError(f"{where} lambdas: expected positive values, got {self.lambdas}")
+        from d3dmm.fit.features import FEATURES
+
+        if self.features not in FEATURES:
+            raise ValueError(f"{where} features: expected one of {', '.join(FEATURES)}, got {self.features!r}")
+        # The updater is checked against training.regressors.LEARNERS where it is learned.
+
+
+@dataclass
+class EvaluationConfig:
+    """``[evaluation]``: identity-disjoint cross-validation."""
+
+    # Methods scored, by registry name (training.methods.registry); empty: every one that can run here.
+    methods: list = field(default_factory=list, metadata={"items": str})
+    folds: int = 10
+    seed: int = 0
+    # px^2, chosen per fold (annotated landmarks are biased: they want more weight on the prior
+    # than exact ones, whose best was 4-64)
+    landmark_lambdas: list = field(default_factory=lambda: [16.0, 64.0, 256.0, 1024.0, 4096.0])
+    eos_lambdas: list = field(default_factory=lambda: [10.0, 30.0, 100.0, 300.0, 1000.0])  # eos's lambda_identity grid
+    lambda_samples: int = 40  # training samples that choose the baselines' lambdas in each fold
+    bootstrap: int = 1000  # resamples of the test identities for the ratios' confidence intervals
+    register_jobs: int = 2
+    # Methods slow per fit (analysis-by-synthesis: mff, ours+mff) are scored on this many test
+    # samples, one fixed random subset (0: every sample); ratios against them use the same subset.
+    slow_subset: int = 300
+    fold_jobs: int = 1  # folds run at once, each in its own process with one thread
+
+    def validate(self, where):
+        if self.folds < 2:
+            raise ValueError(f"{where} folds: expected at least 2, got {self.folds}")
+        if not self.landmark_lambdas or any(v <= 0 for v in self.landmark_lambdas):
+            raise ValueError(f"{where} landmark_lambdas: expected positive values, got {self.landmark_lambdas}")
+        check_positive(where, "lambda_samples", self.lambda_samples)
+        check_positive(where, "bootstrap", self.bootstrap)
+        if not self.eos_lambdas or any(v <= 0 for v in self.eos_lambdas):
+            raise ValueError(f"{where} eos_lambdas: expected positive values, got {self.eos_lambdas}")
+        check_positive(where, "register_jobs", self.register_jobs)
+        check_positive(where, "fold_jobs", self.fold_jobs)
+        if self.slow_subset < 0:
+            raise ValueError(f"{where} slow_subset: expected 0 (every sample) or a positive count, got {self.slow_subset}")
+
+
+@dataclass
+class MffConfig:
+    """``[mff]``: the analysis-by-synthesis baseline (``d3dmm.training.mff``)."""
+
+    shape_components: int = 40  # shape components refined (the rest keep the start's values)
+    albedo_components: int = 10  # albedo components fitted (models without albedo: a constant)
+    vertices: int = 1500  # face vertices whose pixels are compared
+    levels: list = field(default_factory=lambda: [4.0, 2.0, 1.0])  # pyramid downsampling, coarse to fine
+    iterations: list = field(default_factory=lambda: [6.0, 4.0, 3.0])  # Gauss-Newton steps per level
+    pixel_weight: float = 0.02  # weight of the pixel term (its residuals are correlated)
+    landmark_sigma_mm: float = 6.0  # the landmarks' trusted accuracy on the face
+    contour_sigma_px: float = 3.0  # the outline-to-edge residual's scale
+    contour_truncate_px: float = 8.0  # edges farther than this from the outline are ignored
+    huber: float = 2.0  # pixel residuals beyond this many robust sigmas are down-weighted
+    # ours+mff: the shape prior centred on the cascade's result, as wide as its held-out error
+    # per coefficient (else the model's prior, and the refinement forgets its start)
+    cascade_prior: bool = True
+
+    def validate(self, where):
+        for key in ("shape_components", "vertices", "pixel_weight", "landmark_sigma_mm", "contour_sigma_px",
+                    "contour_truncate_px", "huber"):
+            check_positive(where, key, getattr(self, key))
+        if self.albedo_components < 0:
+            raise ValueError(f"{where} albedo_components: expected a count >= 0, got {self.albedo_components}")
+        if not self.levels or len(self.levels) != len(self.iterations):
+            raise ValueError(f"{where} levels and iterations: expected lists of the same non-zero length, "
+                             f"got {len(self.levels)} and {len(self.iterations)}")
+        for key in ("levels", "iterations"):
+            values = getattr(self, key)
+            if any(v < 1 or v != int(v) for v in values):
+                raise ValueError(f"{where} {key}: expected whole numbers >= 1, got {values}")
+
+
+@dataclass
+class Config:
+    """A whole config file: every section, in the order error messages list them."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    cascade: CascadeConfig = field(default_factory=CascadeConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    mff: MffConfig = field(default_factory=MffConfig)
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+
+def config_from_dict(data, source="config"):
+    """Build a :class:`Config` from a parsed TOML dict, checking every section and key."""
+    return read_sections(Config(), data, source)
+
+
+def load_config(path=None):
+    """Read a config file; ``None`` gives the defaults."""
+    if path is None:
+        return Config()
+    return config_from_dict(read_toml(path), source=str(path))
