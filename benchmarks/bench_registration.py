@@ -2,8 +2,11 @@
 
 On synthetic scans with complete ground truth (the foundation's typical defects, and a
 ``hard_`` setting with 30-40% of the face missing). A vertex is "in a hole" when its
-true position has no valid scan point within 1.5 mm. Prints one JSON object as its
-last line (keys in README.md).
+true position has no valid scan point within 1.5 mm. The samples' landmarks are annotated
+as people do (the default convention); the keys with the suffix ``_vertices`` register the
+same scans from their landmark vertices seen (the old convention). Curvature landmarks
+(found on the scan itself) are scored against the true vertices and registered from alone.
+Prints one JSON object as its last line (keys in README.md).
 """
 
 from __future__ import annotations
@@ -27,7 +30,9 @@ from d3dmm.evaluation.metrics import fitted_depth, outline_band, region_masks, r
 from d3dmm.render.renderer import set_raycast_threads
 from d3dmm.io.sample import load_sample
 from d3dmm.registration.batch import register_dataset
-from d3dmm.registration.register import register, usable_landmarks
+from d3dmm.registration.curvature import NoFaceError, find_landmarks
+from d3dmm.registration.landmarks import LandmarkTerms
+from d3dmm.registration.register import register
 from d3dmm.training.synth import synthesize
 
 HOLE_MM = 1.5
@@ -53,7 +58,13 @@ def accuracy(model, sample, vertices, holes):
     return {
         "observed_mm": float(surface[~holes].mean()), "holes_mm": float(surface[holes].mean()),
         "correspondence_mm": float(corr.mean()), "holes_correspondence_mm": float(corr[holes].mean()),
+        "_corr": corr,
     }
+
+
+def landmarks_of(sample, convention):
+    """The sample's landmarks in ``convention``: as annotated (the data's), or its vertices seen."""
+    return sample.landmarks if convention == "annotated" else sample.landmarks_vertices
 
 
 def target_rmse(model, sample, fit):
@@ -88,7 +99,12 @@ def scan_mesh(points, max_edge_mm=4.0):
 
 
 def mean_of(rows):
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if not k.startswith("_")}
+
+
+def p95_of(rows):
+    """The 95th percentile of the correspondence error over every vertex of every scan."""
+    return float(np.percentile(np.concatenate([r["_corr"] for r in rows]), 95))
 
 
 def single_core():
@@ -108,6 +124,7 @@ def main():
     default = RegistrationConfig()
     landmark_start = RegistrationConfig(initial_fits=0)
     plain = RegistrationConfig(initial_fits=0, prior=False)
+    curvature = RegistrationConfig(landmark_source="curvature")
     out = {"n_scans": n_scans, "n_vertices": model.n_vertices}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -115,48 +132,80 @@ def main():
         hard_files = make_data(tmp / "hard", n_hard, "hard", 12)
         old_affinity = single_core()
         with threadpool_limits(limits=1):
-            for prefix, group in (("", files), ("hard_", hard_files)):
-                rows, start_rows, prior_rows, plain_rows, lm_start_rows, targets, times = [], [], [], [], [], [], []
-                for f in group:
-                    s = load_sample(f)
-                    holes = holes_of(s)
-                    t = time.perf_counter()
-                    r = register(model, s.points, s.landmarks, s.pixels_per_mm, default)
-                    times.append(time.perf_counter() - t)
-                    rows.append(accuracy(model, s, r.vertices, holes))
-                    start_rows.append(accuracy(model, s, r.start, holes))
-                    targets.append(target_rmse(model, s, r.fit))
-                    rp = register(model, s.points, s.landmarks, s.pixels_per_mm, landmark_start)
-                    rn = register(model, s.points, s.landmarks, s.pixels_per_mm, plain)
-                    prior_rows.append(accuracy(model, s, rp.vertices, holes))
-                    plain_rows.append(accuracy(model, s, rn.vertices, holes))
-                    lm_start_rows.append(accuracy(model, s, rp.start, holes))
-                    out.setdefault(prefix + "invalid_fraction", []).append(s.meta["invalid_fraction"])
-                out[prefix + "invalid_fraction"] = float(np.mean(out[prefix + "invalid_fraction"]))
-                for key, value in mean_of(rows).items():
-                    out[prefix + key] = value
-                out[prefix + "holes_correspondence_mm_prior"] = mean_of(prior_rows)["holes_correspondence_mm"]
-                out[prefix + "holes_correspondence_mm_plain_nicp"] = mean_of(plain_rows)["holes_correspondence_mm"]
-                out[prefix + "holes_correspondence_mm_landmark_start"] = mean_of(lm_start_rows)["holes_correspondence_mm"]
-                out[prefix + "correspondence_mm_start"] = mean_of(start_rows)["correspondence_mm"]
-                out[prefix + "holes_correspondence_mm_start"] = mean_of(start_rows)["holes_correspondence_mm"]
-                out[prefix + "observed_mm_start"] = mean_of(start_rows)["observed_mm"]
-                for key, value in mean_of(targets).items():
-                    out[prefix + key] = value
-                if not prefix:
-                    out["s_per_scan"] = float(np.median(times))
-            # trimesh on the same scan mesh, landmarks and start.
+            # The default convention (annotated) first, then the old one (suffix _vertices).
+            for convention, suffix in (("annotated", ""), ("vertices", "_vertices")):
+                for prefix, group in (("", files), ("hard_", hard_files)):
+                    rows, start_rows, prior_rows, plain_rows, lm_start_rows, targets, times = [], [], [], [], [], [], []
+                    for f in group:
+                        s = load_sample(f)
+                        holes = holes_of(s)
+                        lm = landmarks_of(s, convention)
+                        t = time.perf_counter()
+                        r = register(model, s.points, lm, s.pixels_per_mm, default, convention=convention)
+                        times.append(time.perf_counter() - t)
+                        rows.append(accuracy(model, s, r.vertices, holes))
+                        start_rows.append(accuracy(model, s, r.start, holes))
+                        targets.append(target_rmse(model, s, r.fit))
+                        if suffix:
+                            continue
+                        rp = register(model, s.points, lm, s.pixels_per_mm, landmark_start, convention=convention)
+                        rn = register(model, s.points, lm, s.pixels_per_mm, plain, convention=convention)
+                        prior_rows.append(accuracy(model, s, rp.vertices, holes))
+                        plain_rows.append(accuracy(model, s, rn.vertices, holes))
+                        lm_start_rows.append(accuracy(model, s, rp.start, holes))
+                        out.setdefault(prefix + "invalid_fraction", []).append(s.meta["invalid_fraction"])
+                    for key, value in mean_of(rows).items():
+                        out[prefix + key + suffix] = value
+                    out[prefix + "correspondence_p95_mm" + suffix] = p95_of(rows)
+                    out[prefix + "correspondence_mm_start" + suffix] = mean_of(start_rows)["correspondence_mm"]
+                    if not prefix:
+                        out["s_per_scan" + suffix] = float(np.median(times))
+                    if suffix:
+                        continue
+                    out[prefix + "invalid_fraction"] = float(np.mean(out[prefix + "invalid_fraction"]))
+                    out[prefix + "holes_correspondence_mm_prior"] = mean_of(prior_rows)["holes_correspondence_mm"]
+                    out[prefix + "holes_correspondence_mm_plain_nicp"] = mean_of(plain_rows)["holes_correspondence_mm"]
+                    out[prefix + "holes_correspondence_mm_landmark_start"] = mean_of(lm_start_rows)["holes_correspondence_mm"]
+                    out[prefix + "holes_correspondence_mm_start"] = mean_of(start_rows)["holes_correspondence_mm"]
+                    out[prefix + "observed_mm_start"] = mean_of(start_rows)["observed_mm"]
+                    for key, value in mean_of(targets).items():
+                        out[prefix + key] = value
+            # Curvature landmarks: found on every scan (typical and hard), and registration from them alone.
+            tip, inner, failures, curv_rows, curv_times = [], [], 0, [], []
+            for f in files + hard_files:
+                s = load_sample(f)
+                t = time.perf_counter()
+                try:
+                    found = find_landmarks(s.points, model)
+                except NoFaceError:
+                    failures += 1
+                    continue
+                curv_times.append(time.perf_counter() - t)
+                truth = lambda i: s.vertices[model.landmark_ids[i]]
+                tip.append(np.linalg.norm(found.points[30] - truth(30)))
+                inner += [np.linalg.norm(found.points[i] - truth(i)) for i in (39, 42)]
+                if f in files:
+                    r = register(model, s.points, None, s.pixels_per_mm, curvature)
+                    curv_rows.append(accuracy(model, s, r.vertices, holes_of(s)))
+            out["curvature_nose_tip_mm"] = float(np.median(tip))
+            out["curvature_inner_eye_mm"] = float(np.median(inner))
+            out["curvature_failures"] = failures
+            out["curvature_s_per_scan"] = float(np.median(curv_times))
+            out["correspondence_mm_curvature"] = mean_of(curv_rows)["correspondence_mm"]
+            out["holes_correspondence_mm_curvature"] = mean_of(curv_rows)["holes_correspondence_mm"]
+            # trimesh on the same scan mesh, landmarks (the vertex-held ones: it has no outline term) and start.
             tm_rows, tm_times, ours_rows = [], [], []
             for f in files[:n_trimesh]:
                 s = load_sample(f)
                 holes = holes_of(s)
-                r = register(model, s.points, s.landmarks, s.pixels_per_mm, default)
+                r = register(model, s.points, s.landmarks, s.pixels_per_mm, default, convention="annotated")
                 ours_rows.append(accuracy(model, s, r.vertices, holes))
-                ids, lifted = usable_landmarks(model, s.points, s.landmarks)
+                terms = LandmarkTerms.from_scan(model, s.points, s.landmarks, s.pixels_per_mm, "annotated")
                 source = trimesh.Trimesh(r.start, model.triangles, process=False)
                 target = scan_mesh(s.points)
                 t = time.perf_counter()
-                moved = trimesh.registration.nricp_amberg(source, target, source_landmarks=ids, target_positions=lifted)
+                moved = trimesh.registration.nricp_amberg(source, target, source_landmarks=terms.ids,
+                                                          target_positions=terms.targets)
                 tm_times.append(time.perf_counter() - t)
                 tm_rows.append(accuracy(model, s, moved, holes))
             tm = mean_of(tm_rows)

@@ -8,49 +8,51 @@ on; ``OUT/summary.json`` gives counts, failures, mean residuals and time.
 
 from __future__ import annotations
 
+import sys
 import time
 import traceback
 from contextlib import nullcontext
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from d3dmm.core.landmarks import SLIDING
 from d3dmm.io.dataset import Dataset, guard_settings, manifest_fingerprint, read_settings, target_path
 from d3dmm.io.fileio import NpzReader, write_json
 from d3dmm.io.model_io import model_fingerprint, save_model_npz
 from d3dmm.io.models import cached_model, load_model
-from d3dmm.io.sample import load_sample
+from d3dmm.io.sample import LANDMARK_CONVENTIONS, load_sample
 from d3dmm.io.targets import Target, load_target, save_target
 from d3dmm.workers import worker_task
 
 from .config import RegistrationConfig
+from .curvature import NoFaceError
 from .register import register
 
-def register_one(model_path, sample_path, out_path, config_dict, single_thread=False, annotated=False):
+def register_one(model_path, sample_path, out_path, config_dict, single_thread=False, convention=None):
     """Register one sample file and write its target; returns a result record (never raises).
 
-    ``annotated``: the sample's landmarks are annotated as people do, and those without a
-    fixed vertex (:data:`d3dmm.core.landmarks.SLIDING`: the jaw on the outline, which lifted to 3D
-    lands on the scan's edge or behind it; the brows' upper edge; the nose ridge as seen)
-    are left out, and the others weigh ``annotated_landmark_weight`` in the 3DMM fits.
+    ``convention``: the convention of the sample's landmarks when the file does not say
+    (its data set's manifest, else ``vertices``); the file's own field wins.
     """
     start = time.perf_counter()
     try:
         with worker_task(single_thread):  # single_thread: in a pool's worker process
             model = cached_model(model_path)
             sample = load_sample(sample_path)
-            landmarks = np.array(sample.landmarks, dtype=float)
             config = RegistrationConfig(**config_dict)
-            if annotated:
-                landmarks[list(SLIDING)] = np.nan
-                config = replace(config, fit_landmark_weight=config.annotated_landmark_weight)
-            result = register(model, sample.points, landmarks, sample.pixels_per_mm, config)
+            convention = sample.landmark_convention or convention or "vertices"
+            try:
+                result = register(model, sample.points, sample.landmarks, sample.pixels_per_mm, config,
+                                  convention=convention)
+            except NoFaceError as exc:
+                raise NoFaceError(f"{sample_path}: {exc}") from None
         meta = {
             "sample": str(sample_path), "identity": sample.identity,
             "scan_residual_mm": result.scan_residual_mm, "target_rms_mm": result.target_rms_mm,
             "observed_fraction": float(result.observed.mean()), "landmarks_used": result.landmarks_used,
+            "landmark_convention": convention, "landmark_source": result.landmark_source,
+            "landmarks_dropped": result.landmarks_dropped,
             "factorisations": result.factorisations, "cg_iterations": result.cg_iterations,
             "diagnostics": result.diagnostics, "seconds": result.seconds,
             **truth_errors(model, result.fit.vertices(model), sample.vertices),
@@ -65,7 +67,7 @@ def register_one(model_path, sample_path, out_path, config_dict, single_thread=F
 
 # Per-target values the summary averages (the truth errors only where the samples have a truth).
 SUMMARY_KEYS = ("scan_residual_mm", "target_rms_mm", "target_error_all_mm", "target_error_face_mm",
-                "target_error_all_max_mm")
+                "target_error_all_p95_mm", "target_error_all_max_mm")
 
 
 def truth_errors(model, fitted, truth):
@@ -83,14 +85,27 @@ def truth_errors(model, fitted, truth):
     Returns
     -------
     dict
-        ``target_error_all_mm`` and ``target_error_face_mm`` (mean distances) and
+        ``target_error_all_mm`` and ``target_error_face_mm`` (mean distances),
+        ``target_error_all_p95_mm`` (the 95th percentile over the vertices) and
         ``target_error_all_max_mm``.
     """
     if truth is None or np.shape(truth) != np.shape(fitted):
         return {}
     d = np.linalg.norm(np.asarray(fitted) - np.asarray(truth), axis=1)
     return {"target_error_all_mm": float(d.mean()), "target_error_face_mm": float(d[model.regions["face"]].mean()),
-            "target_error_all_max_mm": float(d.max())}
+            "target_error_all_p95_mm": float(np.percentile(d, 95)), "target_error_all_max_mm": float(d.max())}
+
+
+def manifest_convention(data, say=True):
+    """The landmark convention the data set's manifest states (``[data] landmarks``), else
+    ``vertices``, said once on stderr; a sample file's own field wins over it."""
+    recorded = data.manifest.get("data", {}).get("landmarks") if isinstance(data.manifest.get("data"), dict) else None
+    if recorded in LANDMARK_CONVENTIONS:
+        return recorded
+    if say:
+        print(f"{data.path}: the manifest states no landmark convention; samples that do not state theirs are "
+              "read as 'vertices'", file=sys.stderr)
+    return "vertices"
 
 
 def _complete_target(path):
@@ -160,9 +175,9 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     start = time.perf_counter()
     records = []
     single = n_jobs != 1 or scheduler is not None
-    annotated = isinstance(data.manifest.get("data"), dict) and data.manifest["data"].get("landmarks") == "annotated"
+    convention = manifest_convention(data)
     calls = (delayed(register_one)(str(model_path), str(s), str(target_path(out_dir, s)), config_dict, single,
-                                   annotated)
+                                   convention)
              for s in todo)
     context = nullcontext()
     client = None
@@ -196,8 +211,13 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
         "failures": failures,
     }
     for key in SUMMARY_KEYS:
-        values = [r[key] for r in every if key in r]
+        values = [r[key] for r in every if key in r and r[key] is not None and np.isfinite(r[key])]
         summary[f"mean_{key}"] = float(np.mean(values)) if values else None
+    errors = [r["target_error_all_mm"] for r in every if r.get("target_error_all_mm") is not None]
+    # The worst target: the largest of the scans' mean distances to the truth.
+    summary["worst_target_error_all_mm"] = float(np.max(errors)) if errors else None
+    summary["landmark_source"] = config.landmark_source
+    summary["landmark_convention"] = convention
     summary["mean_seconds_per_scan"] = float(np.mean([r["seconds"] for r in every])) if every else None
     summary["wall_seconds"] = elapsed
     write_json(out_dir / "summary.json", summary)

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 from d3dmm.config import check_positive, check_within
 
 
+LANDMARK_SOURCES = ("image", "curvature", "both")
+
+
 @dataclass
 class RegistrationConfig:
     """``[registration]``: non-rigid ICP with a 3DMM prior (``registration`` package)."""
@@ -31,10 +34,15 @@ class RegistrationConfig:
     point_to_plane: bool = True  # pull vertices onto the scan's tangent plane (no sliding along it)
     fit_point_to_plane: bool = True  # 3DMM fits to the scan count residuals along its normal
     fit_tangent_weight: float = 0.01  # ... and along the surface times this weight
-    fit_landmark_weight: float = 10.0  # weight of each lifted landmark in those fits (per scan match: 1)
-    # ... for landmarks annotated as people do: a few mm off their vertices, weighed as
-    # heavily as exact ones they pull the fit away from the scan (scale runs off, 2-5x).
-    annotated_landmark_weight: float = 1.0
+    # weight of a landmark of 1 mm spread in those fits (per scan match: 1); each landmark weighs
+    # this over its convention's spread in mm, squared (registration.landmarks)
+    fit_landmark_weight: float = 10.0
+    anneal_fit_landmarks: bool = True  # the fits' weight of inexact landmarks (annotated, curvature) follows landmark_weight's schedule
+    landmark_source: str = "image"  # what places the template: image, curvature or both (registration.register)
+    # with both: image landmarks farther than this from the curvature fit are dropped (annotated points
+    # agreeing with the scan lie up to 19 mm from it on the synthetic scans: the fit is loose away from the nose)
+    landmark_agreement_mm: float = 25.0
+    fit_scale: bool = False  # fit a scale too (false: scan and model are both in mm, the size is the shape's)
     target_components: int = 0  # components of the equation-16 target fit (0: all)
     target_lambda_mm2: float = 0.1  # prior weight of the target fit
 
@@ -46,11 +54,14 @@ class RegistrationConfig:
                     "cg_tolerance"):
             check_positive(where, key, getattr(self, key))
         for key in ("landmark_lambda_mm2", "fit_lambda_mm2", "fill_weight", "target_lambda_mm2", "border_px",
-                    "initial_fits", "target_components", "fit_tangent_weight", "fit_landmark_weight",
-                    "annotated_landmark_weight"):
+                    "initial_fits", "target_components", "fit_tangent_weight", "fit_landmark_weight"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
         if any(a <= 0 for a in self.stiffness):
             raise ValueError(f"{where} stiffness: expected positive values, got {self.stiffness}")
+        if self.landmark_source not in LANDMARK_SOURCES:
+            raise ValueError(f"{where} landmark_source: expected one of {', '.join(LANDMARK_SOURCES)}, "
+                             f"got {self.landmark_source!r}")
+        check_positive(where, "landmark_agreement_mm", self.landmark_agreement_mm)
         check_within(where, "max_normal_angle_deg", self.max_normal_angle_deg, 0.0, 180.0)
         check_within(where, "cg_tolerance", self.cg_tolerance, 0.0, 1.0)

@@ -1,9 +1,12 @@
 """Fitting the morphable model to 3D points: similarity pose plus prior-regularised shape.
 
-Minimises ``sum_i w_i |s R (mean_i + B_i alpha) + t - y_i|^2 + lam |alpha / sigma|^2`` by
-Gauss-Newton on shape and similarity together (:mod:`d3dmm.optim.gauss_newton`), from the
-mean shape's Umeyama similarity. ``lam`` is the variance of the points' noise in mm^2, so
-the shape estimate is the MAP one under the model's Gaussian prior.
+Minimises ``sum_i w_i r_i^T M_i r_i + lam |alpha / sigma|^2`` with ``r_i = s R (mean_i + B_i alpha)
++ t - y_i`` by Gauss-Newton on shape and similarity together (:mod:`d3dmm.optim.gauss_newton`),
+from the given fit or the mean shape's Umeyama similarity. ``M_i`` is the identity, or
+``a I + n n^T`` about a normal ``n``: point to plane (scan matches), or point to line in the
+image (``a = 0``, ``n`` in the image plane: an outline point, its depth free). ``lam`` is the
+variance of the points' noise in mm^2, so the shape estimate is the MAP one under the model's
+Gaussian prior.
 """
 
 from __future__ import annotations
@@ -38,9 +41,10 @@ class ModelFit:
 
     def vertices(self, model, ids=None):
         """Posed vertices ``(n, 3)`` (or those of ``ids``), camera-frame mm."""
-        shape = model.instance(self.alpha)
-        if ids is not None:
-            shape = shape[ids]
+        if ids is None:
+            shape = model.instance(self.alpha)
+        else:  # only their rows of the basis: the landmark and outline terms ask for a few each step
+            shape = model.submodel(np.asarray(ids).reshape(-1), len(self.alpha)).shape(self.alpha)
         return self.scale * shape @ self.rotation.T + self.translation
 
     def pose(self, pixels_per_mm):
@@ -111,8 +115,12 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
         in full along the normal and times ``tangent_weight`` along the surface
         (point-to-plane): the model may slide along the scan to where its shape fits,
         instead of copying the matches' tangential placement.
-    tangent_weight : float
-        Weight of the along-surface residual relative to the normal one (with ``normals``).
+        A row of zeros keeps that point's residual isotropic (a landmark among scan matches).
+    tangent_weight : float or (m,) float
+        Weight of the residual's part across ``normals`` (along the surface) relative to its
+        part along them (with ``normals``), per point if an array. 0 with a normal in the
+        image plane (z = 0) makes a point-to-line term in the image: an outline point, whose
+        depth the image does not give (its target's z is then ignored).
 
     Returns
     -------
@@ -126,19 +134,38 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
     w = np.ones(len(ids)) if weights is None else np.asarray(weights, dtype=float)
     sub = model.submodel(ids, k)
     basis, mean = sub.basis, sub.mean
-    w3 = np.repeat(w, 3)
-    gram = _gram(model, ids, basis, w, k)
+    # Per point the metric w (a I + b n n^T) on the residual: isotropic (a 1, b 0), or along a
+    # normal n (b 1) with a = tangent_weight across it (point to plane; 0: point to line).
+    iso, along = np.ones(len(ids)), np.zeros(len(ids))
+    axis_cam = np.zeros((len(ids), 3))
     if normals is not None:
         normals = np.asarray(normals, dtype=float)
         if normals.shape != targets.shape:
             raise ValueError(f"fit_model normals: expected shape {targets.shape}, got {normals.shape}")
-        gram = tangent_weight * gram
+        tangent = np.broadcast_to(np.asarray(tangent_weight, dtype=float), (len(ids),))
+        plane = np.any(normals != 0, axis=1)
+        iso[plane], along[plane], axis_cam[plane] = tangent[plane], 1.0, normals[plane]
+    w_iso, w_n = w * iso, w * along
+    w3 = np.repeat(w_iso, 3)
+    # The scan matches share one weight (their tangent weight), factored out so that _gram's
+    # fast path serves them.
+    values, counts = np.unique(iso[iso > 0], return_counts=True)
+    common = float(values[np.argmax(counts)]) if len(values) else 1.0
+    gram = common * _gram(model, ids, basis, w_iso / common, k)
+    directional = np.any(w_n != 0)
     prior = lam / model.variances[:k]
     alpha = np.zeros(k)
     if init is not None:
         m = min(k, len(init.alpha))
         alpha[:m] = init.alpha[:m]
-    s, rot, t = similarity(mean + (basis @ alpha).reshape(-1, 3), targets, w, allow_scale)
+    if init is not None:
+        # From the given placement: a similarity to these targets would copy their tangential
+        # placement (closest points keep the start's), which point to plane is meant to undo.
+        s, rot, t = (init.scale if allow_scale else 1.0), init.rotation, init.translation
+    else:
+        # Points without an isotropic part (outline points, depth unknown) stay out of the start's similarity.
+        w_sim = np.where(iso > 0, w, 0.0) if np.any(iso > 0) else w
+        s, rot, t = similarity(mean + (basis @ alpha).reshape(-1, 3), targets, w_sim, allow_scale)
     n_pose = 7 if allow_scale else 6
 
     # Step: (alpha, omega, tau[, sigma]), the model-frame increment x <- exp(sigma) exp([omega]) x + tau.
@@ -161,27 +188,23 @@ def fit_model(model, ids, targets, weights=None, lam=1.0, n_components=None, ite
             pose_j = np.concatenate([pose_j, x[:, :, None]], axis=2)
         pose_j = pose_j.reshape(-1, n_pose)
         h = np.zeros((k + n_pose, k + n_pose))
-        if normals is None:
-            wp = pose_j * w3[:, None]
-            h[:k, :k] = gram
-            h[:k, k:] = basis.T @ wp
-            h[k:, k:] = pose_j.T @ wp
-            g = np.concatenate([basis.T @ (w3 * r), wp.T @ r])
-            cost = r @ (w3 * r)
-        else:
-            # Metric per point: w (n n^T + eps I); its normal part as one extra row per point.
-            n_local = normals @ rot
+        wp = pose_j * w3[:, None]
+        h[:k, :k] = gram
+        h[:k, k:] = basis.T @ wp
+        h[k:, k:] = pose_j.T @ wp
+        g = np.concatenate([basis.T @ (w3 * r), wp.T @ r])
+        cost = r @ (w3 * r)
+        if directional:
+            # The directional part of the metric as one extra row per point (n in the model frame).
+            n_local = axis_cam @ rot
             nb = np.einsum("mc,mck->mk", n_local, basis.reshape(-1, 3, k))
             npj = np.einsum("mc,mcp->mp", n_local, pose_j.reshape(-1, 3, n_pose))
             rn = np.sum(n_local * r.reshape(-1, 3), axis=1)
-            eps = tangent_weight
-            wp = pose_j * w3[:, None]
-            h[:k, :k] = gram + nb.T @ (nb * w[:, None])
-            h[:k, k:] = eps * (basis.T @ wp) + nb.T @ (npj * w[:, None])
-            h[k:, k:] = eps * (pose_j.T @ wp) + npj.T @ (npj * w[:, None])
-            g = np.concatenate([eps * (basis.T @ (w3 * r)) + nb.T @ (w * rn),
-                                eps * (wp.T @ r) + npj.T @ (w * rn)])
-            cost = eps * (r @ (w3 * r)) + rn @ (w * rn)
+            h[:k, :k] += nb.T @ (nb * w_n[:, None])
+            h[:k, k:] += nb.T @ (npj * w_n[:, None])
+            h[k:, k:] += npj.T @ (npj * w_n[:, None])
+            g += np.concatenate([nb.T @ (w_n * rn), npj.T @ (w_n * rn)])
+            cost += rn @ (w_n * rn)
         h[k:, :k] = h[:k, k:].T
         return NormalEquations(h, g, cost)
 

@@ -1,9 +1,12 @@
 """Register a 3DMM template onto one depth scan and fit the regression targets.
 
-1. Lift the 2D landmarks to 3D through the depth image (a landmark in a hole is dropped).
-2. Similarity-align the model's landmarks to them, then a prior-regularised 3DMM fit to
-   the landmarks; then fits to the closest scan points, point-to-plane and with the
-   landmarks kept in (the scan fixes the surface, the landmarks the placement along it).
+1. The landmark terms (:mod:`registration.landmarks`, by the landmarks' convention): 2D
+   landmarks lifted to 3D through the depth image (a landmark in a hole is dropped), or an
+   annotated jaw held to the template's outline; or landmarks found on the scan by its
+   curvature (:mod:`registration.curvature`), or both.
+2. A prior-regularised 3DMM fit to the landmarks; then fits to the closest scan points,
+   point-to-plane and with the landmarks kept in (the scan fixes the surface, the
+   landmarks the placement along it).
 3. Optimal-step non-rigid ICP from that template, stiffness and landmark weight
    decreasing; matches are closest valid scan points, rejected when too far, when the
    normals disagree, or on the scan's border. The steps' conjugate gradients are
@@ -21,16 +24,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from d3dmm.core.landmarks import check_landmarks
 from d3dmm.core.mesh import vertex_normals
 
 from .config import RegistrationConfig
 from .fit import ModelFit, fit_model
-from .lift import lift_landmarks
+from .curvature import find_landmarks
+from .landmarks import VERTEX_SPREAD_MM, LandmarkTerms, check_convention
 from .nicp import NICPSystem, reference_factor
 from .scan import Matching, Scan
 
-MIN_LANDMARKS = 4
+# Fewer template vertices matched to the scan than this registers nothing (the settings reject every match).
+MIN_MATCHES = 3
 # A face scan in millimetres spans about 100-300 mm; outside this range the units are wrong.
 SCAN_EXTENT_RANGE_MM = (40.0, 1000.0)
 # Gauss-Newton steps of the fit before NICP and of the target fit (both start near the
@@ -63,6 +67,10 @@ class RegistrationResult:
     start : (n, 3) float, camera-frame mm
         The NICP start (the landmark and closest-point fits).
     landmarks_used : int
+    landmark_source : str
+        What placed the template (``image``, ``curvature`` or ``both``).
+    landmarks_dropped : list of int
+        With ``both``: the image landmarks (iBUG indices) that disagreed with the curvature ones.
     diagnostics : list of dict
         One per NICP iteration: stiffness, landmark weight, accepted fraction, residual.
     seconds : float
@@ -77,6 +85,8 @@ class RegistrationResult:
     target_rms_mm: float
     start: np.ndarray
     landmarks_used: int
+    landmark_source: str = "image"
+    landmarks_dropped: list = field(default_factory=list)
     diagnostics: list = field(default_factory=list)
     factorisations: int = 0
     cg_iterations: int = 0
@@ -96,19 +106,6 @@ def check_scan_units(points, model):
             f"scan: the valid points span {extent:g} units; a face in millimetres spans {lo:g}-{hi:g} "
             "(model and scan units disagree: metres instead of millimetres?)"
         )
-
-
-def usable_landmarks(model, points, landmarks):
-    """Landmarks the model defines and the scan has a depth for: ``(ids, targets)``."""
-    landmarks = check_landmarks(landmarks, infinite="infinite values")
-    lifted = lift_landmarks(points, landmarks)
-    keep = np.isfinite(lifted[:, 0]) & (model.landmark_ids >= 0)
-    if keep.sum() < MIN_LANDMARKS:
-        raise ValueError(
-            f"landmarks: only {int(keep.sum())} usable (defined by the model, finite, and on valid depth); "
-            f"need at least {MIN_LANDMARKS}"
-        )
-    return model.landmark_ids[keep], lifted[keep]
 
 
 @dataclass(eq=False)
@@ -135,38 +132,64 @@ class NICPStep:
 
 
 class _ScanFit:
-    """The prior-regularised 3DMM fits to a scan's matches, with the lifted landmarks kept in."""
+    """The prior-regularised 3DMM fits to a scan's matches, with the landmark terms kept in."""
 
-    def __init__(self, model, lm_ids, lm_targets, config):
-        self.model, self.lm_ids, self.lm_targets, self.c = model, lm_ids, lm_targets, config
+    def __init__(self, model, terms, config):
+        self.model, self.terms, self.c = model, terms, config
         self.k = min(config.prior_components, model.n_components)
         self.all_ids = np.arange(model.n_vertices)
 
     def landmarks_only(self):
-        return fit_model(self.model, self.lm_ids, self.lm_targets, lam=self.c.landmark_lambda_mm2, n_components=self.k)
+        """The landmark fit: placed by the vertex-held points, then refitted with every term."""
+        c, terms = self.c, self.terms
+        ids, targets, weights, _, _ = terms.rows(self.model, None, 1.0)
+        fit = fit_model(self.model, ids, targets, weights=weights, lam=c.landmark_lambda_mm2, n_components=self.k,
+                        allow_scale=c.fit_scale)
+        if terms.outline:
+            ids, targets, weights, normals, tangent = terms.rows(self.model, fit, 1.0)
+            fit = fit_model(self.model, ids, targets, weights=weights, lam=c.landmark_lambda_mm2, n_components=self.k,
+                            init=fit, normals=normals, tangent_weight=tangent, allow_scale=c.fit_scale)
+        return fit
 
-    def __call__(self, targets, accepted, scan_normals, init, iterations):
-        c, lm_ids = self.c, self.lm_ids
+    def __call__(self, targets, accepted, scan_normals, init, iterations, landmark_factor=1.0):
+        c = self.c
         if accepted.sum() < 3:
             return init
-        ids, points_, weights = self.all_ids[accepted], targets[accepted], np.ones(int(accepted.sum()))
-        plane = scan_normals[accepted] if c.fit_point_to_plane else None
+        n = int(accepted.sum())
+        ids, points_, weights = self.all_ids[accepted], targets[accepted], np.ones(n)
+        normals = scan_normals[accepted] if c.fit_point_to_plane else np.zeros((n, 3))
+        tangent = np.full(n, c.fit_tangent_weight if c.fit_point_to_plane else 1.0)
         if c.fit_landmark_weight > 0:
             # The landmarks anchor the placement along the surface, which the scan cannot.
-            ids, points_ = np.concatenate([ids, lm_ids]), np.concatenate([points_, self.lm_targets])
-            lw = c.fit_landmark_weight**2
-            if plane is not None:
-                # Zero normal: only the isotropic part counts, so scale it back to full weight.
-                plane = np.concatenate([plane, np.zeros((len(lm_ids), 3))])
-                lw /= c.fit_tangent_weight
-            weights = np.concatenate([weights, np.full(len(lm_ids), lw)])
+            lm = self.terms.rows(self.model, init, c.fit_landmark_weight, landmark_factor)
+            ids, points_, weights, normals, tangent = (np.concatenate([a, b]) for a, b in
+                                                       zip((ids, points_, weights, normals, tangent), lm))
         return fit_model(self.model, ids, points_, weights=weights, lam=c.fit_lambda_mm2, n_components=self.k,
-                         init=init, iterations=iterations, normals=plane, tangent_weight=c.fit_tangent_weight)
+                         init=init, iterations=iterations, normals=normals, tangent_weight=tangent,
+                         allow_scale=c.fit_scale)
 
 
-def start_fit(model, scan, scan_fit, matching, config):
-    """Phase 2: the 3DMM fit to the landmarks, then ``initial_fits`` fits to the closest scan points."""
-    fit = scan_fit.landmarks_only()
+def landmark_terms(model, points, landmarks, pixels_per_mm, convention, config):
+    """The landmark terms of ``config.landmark_source``: ``(terms, curvature or None, dropped image indices)``."""
+    source = config.landmark_source
+    found = find_landmarks(points, model) if source != "image" else None
+    if source == "curvature":
+        return LandmarkTerms.from_curvature(model, found), found, []
+    terms = LandmarkTerms.from_scan(model, points, landmarks, pixels_per_mm, convention)
+    if source == "image":
+        return terms, None, []
+    kept, dropped = terms.agreeing(model, found.fit, config.landmark_agreement_mm)
+    if len(kept) == 0:
+        raise ValueError(f"image and curvature landmarks disagree: every image landmark lies farther than "
+                         f"{config.landmark_agreement_mm:g} mm from the template placed by the curvature landmarks "
+                         f"({', '.join(str(i) for i in sorted(found.points))})")
+    return kept + LandmarkTerms.from_curvature(model, found), found, dropped
+
+
+def start_fit(model, scan, scan_fit, matching, config, start=None):
+    """Phase 2: the 3DMM fit to the landmarks (or ``start``, a fit already made), then
+    ``initial_fits`` fits to the closest scan points."""
+    fit = scan_fit.landmarks_only() if start is None else start
     for _ in range(config.initial_fits):
         current = fit.vertices(model)
         raw, accepted, _, scan_normals = scan.match_with_normals(current, vertex_normals(current, model.triangles),
@@ -175,7 +198,7 @@ def start_fit(model, scan, scan_fit, matching, config):
     return fit
 
 
-def nicp_steps(model, scan, fit, scan_fit, matching, config, lm_ids, lm_targets):
+def nicp_steps(model, scan, fit, scan_fit, matching, config):
     """Phases 3 and 4: optimal-step non-rigid ICP from ``fit``'s template, one step at a time.
 
     A generator, so a caller can watch, plot or stop the registration: it yields a
@@ -185,10 +208,15 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config, lm_ids, lm_targets)
     start = fit.vertices(model)
     system = NICPSystem(start, model.triangles, rotation=fit.rotation)
     vertices = start
+    terms = scan_fit.terms
+    # NICP pulls the vertex-held landmarks only, each by its spread (the outline is the fits').
     lm_mask = np.zeros(model.n_vertices, dtype=bool)
-    lm_mask[lm_ids] = True
+    lm_mask[terms.ids] = True
     lm_target_full = np.zeros((model.n_vertices, 3))
-    lm_target_full[lm_ids] = lm_targets
+    lm_target_full[terms.ids] = terms.targets
+    lm_scale = np.zeros(model.n_vertices)
+    lm_scale[terms.ids] = VERTEX_SPREAD_MM / terms.spread
+    first = max(c.landmark_weight[0], 1e-12)
     for level, (alpha, beta) in enumerate(zip(c.stiffness, c.landmark_weight)):
         for it in range(c.iterations_per_level):
             normals = vertex_normals(vertices, model.triangles)
@@ -198,7 +226,9 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config, lm_ids, lm_targets)
                 targets = vertices + np.sum((raw - vertices) * scan_normals, axis=1)[:, None] * scan_normals
             w2 = accepted.astype(float)
             if c.prior:
-                fit = scan_fit(raw, accepted, scan_normals, fit, c.prior_fit_iterations)
+                # The fits' landmark weight follows NICP's schedule: to zero once the scan holds the template.
+                factor = beta / first if c.anneal_fit_landmarks else 1.0
+                fit = scan_fit(raw, accepted, scan_normals, fit, c.prior_fit_iterations, factor)
                 filled = fit.vertices(model)
                 if c.fill_along_normal:
                     # Pull toward the fitted surface along its normal only: the model supplies
@@ -208,7 +238,7 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config, lm_ids, lm_targets)
                 targets = np.where(accepted[:, None], targets, filled)
                 w2 = np.where(accepted, 1.0, c.fill_weight**2)
             if beta > 0:
-                b2 = np.where(lm_mask, beta**2, 0.0)
+                b2 = np.where(lm_mask, (beta * lm_scale) ** 2, 0.0)
                 merged = w2 + b2
                 targets = np.where(lm_mask[:, None], (w2[:, None] * targets + b2[:, None] * lm_target_full)
                                    / np.maximum(merged, 1e-12)[:, None], targets)
@@ -225,7 +255,7 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config, lm_ids, lm_targets)
     return system
 
 
-def register(model, points, landmarks, pixels_per_mm, config=None):
+def register(model, points, landmarks, pixels_per_mm, config=None, *, convention=None):
     """Register the model's template onto one scan (the phases in the module docstring).
 
     Parameters
@@ -234,8 +264,16 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
     points : (H, W, 3) float, camera-frame mm; NaN where invalid
     landmarks : (68, 2) float, pixels; NaN where unknown
     pixels_per_mm : float
-        The scan camera's resolution (for the target pose).
+        The scan camera's resolution (for the target pose and the outline terms).
     config : RegistrationConfig, optional
+    convention : {"vertices", "annotated"}
+        Which convention the landmarks follow (:mod:`registration.landmarks`); required with
+        image landmarks, since the two are registered differently and the landmarks cannot tell.
+
+    ``config.landmark_source`` chooses what places the template: ``image`` (``landmarks``),
+    ``curvature`` (landmarks found on the scan, :mod:`registration.curvature`; ``landmarks``
+    may be None) or ``both`` (the image landmarks farther than ``landmark_agreement_mm`` from
+    the template fitted to the curvature landmarks dropped, the curvature ones added).
 
     Returns
     -------
@@ -243,21 +281,23 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
     """
     start_time = time.perf_counter()
     c = config or RegistrationConfig()
+    if c.landmark_source != "curvature":
+        check_convention(convention)
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[2] != 3:
         raise ValueError(f"points: expected shape (H, W, 3), got {points.shape}")
     check_scan_units(points, model)
-    lm_ids, lm_targets = usable_landmarks(model, points, landmarks)
+    terms, found, dropped = landmark_terms(model, points, landmarks, pixels_per_mm, convention, c)
     scan = Scan(points, border_px=c.border_px)
     # One closest-point query per step serves both: the 3DMM fits take the raw closest
     # points (with fit_point_to_plane, counting the residual along the scan normal, so the
     # model may slide to where its shape fits); NICP takes their feet on the tangent plane.
     matching = Matching(c.max_distance_mm, c.max_normal_angle_deg, reject_border=True, point_to_plane=False)
-    scan_fit = _ScanFit(model, lm_ids, lm_targets, c)
-    fit = start_fit(model, scan, scan_fit, matching, c)
+    scan_fit = _ScanFit(model, terms, c)
+    fit = start_fit(model, scan, scan_fit, matching, c, found.fit if c.landmark_source == "curvature" else None)
     start = fit.vertices(model)
     vertices, diagnostics = start, []
-    steps = nicp_steps(model, scan, fit, scan_fit, matching, c, lm_ids, lm_targets)
+    steps = nicp_steps(model, scan, fit, scan_fit, matching, c)
     while True:
         try:
             step = next(steps)
@@ -268,8 +308,13 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
         diagnostics.append(step.diagnostics)
     # Phase 5. The final matches decide which vertices count as observed.
     _, accepted, distance = scan.match(vertices, vertex_normals(vertices, model.triangles), matching)
+    if accepted.sum() < MIN_MATCHES:
+        raise ValueError(f"scan: {int(accepted.sum())} of the template's {model.n_vertices} vertices have a scan match "
+                         f"(need {MIN_MATCHES}): [registration] border_px = {c.border_px}, max_distance_mm = "
+                         f"{c.max_distance_mm:g} or max_normal_angle_deg = {c.max_normal_angle_deg:g} rejects the rest")
     target_fit = fit_model(model, np.arange(model.n_vertices), vertices, lam=c.target_lambda_mm2,
-                           n_components=c.target_components or None, init=fit, iterations=TARGET_FIT_ITERATIONS)
+                           n_components=c.target_components or None, init=fit, iterations=TARGET_FIT_ITERATIONS,
+                           allow_scale=c.fit_scale)
     fitted = target_fit.vertices(model)
     return RegistrationResult(
         vertices=vertices,
@@ -280,7 +325,9 @@ def register(model, points, landmarks, pixels_per_mm, config=None):
         scan_residual_mm=float(np.mean(distance[accepted])) if accepted.any() else float("nan"),
         target_rms_mm=float(np.sqrt(np.mean(np.sum((fitted - vertices) ** 2, axis=1)))),
         start=start,
-        landmarks_used=len(lm_ids),
+        landmarks_used=len(terms),
+        landmark_source=c.landmark_source,
+        landmarks_dropped=dropped,
         diagnostics=diagnostics,
         factorisations=system.factorisations,
         cg_iterations=system.cg_iterations,

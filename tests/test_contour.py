@@ -128,10 +128,10 @@ def test_eos_fits_with_its_contour_on_annotated_landmarks(conventions, small_mod
     assert abs(pose.euler[0] - WeakPerspectivePose.from_vector(s.pose).euler[0]) < 15.0
 
 
-def test_registration_leaves_out_the_sliding_points_of_annotated_landmarks(default_model, tmp_path):
+def test_registration_holds_annotated_jaw_points_to_the_outline(default_model, tmp_path):
     small_model = default_model  # the built-in mesh reaches past the jaw, as the demo's
-    from d3dmm.io.targets import load_target
-    from d3dmm.registration.batch import register_one
+    from d3dmm.registration.config import RegistrationConfig
+    from d3dmm.registration.register import register
 
     c = Config()
     c.data.identities, c.data.samples_per_identity, c.data.seed = 3, 1, 5  # the default image size
@@ -140,14 +140,13 @@ def test_registration_leaves_out_the_sliding_points_of_annotated_landmarks(defau
     c.data.landmarks = "annotated"
     c.data.annotator_bias = 0.0  # the annotator's offsets bias every landmark; here only the sliding ones
     synthesize(c, tmp_path / "ds", model=small_model, progress=False)
-    config = {}  # the default registration, whose landmark fits start it
     errors = {}
-    for skip in (False, True):
+    for convention in ("vertices", "annotated"):  # the same annotated landmarks taken as vertices, and as they are
         for sample in sorted((tmp_path / "ds" / "samples").glob("*.npz")):
-            out = tmp_path / f"t{skip}" / sample.name
-            out.parent.mkdir(exist_ok=True)
-            assert register_one(str(tmp_path / "ds" / "model.npz"), str(sample), str(out), config, annotated=skip)["ok"]
-            truth = small_model.instance(load_sample(sample).alpha)
-            fitted = small_model.instance(load_target(out).alpha)
-            errors.setdefault(skip, []).append(np.sqrt(np.mean(np.sum((fitted - truth) ** 2, axis=1))))
-    assert np.mean(errors[True]) < 0.7 * np.mean(errors[False])
+            s = load_sample(sample)
+            assert s.landmark_convention == "annotated"
+            r = register(small_model, s.points, s.landmarks, s.pixels_per_mm, RegistrationConfig(), convention=convention)
+            truth = small_model.instance(s.alpha)
+            fitted = small_model.instance(r.alpha)
+            errors.setdefault(convention, []).append(np.sqrt(np.mean(np.sum((fitted - truth) ** 2, axis=1))))
+    assert np.mean(errors["annotated"]) < 0.7 * np.mean(errors["vertices"])

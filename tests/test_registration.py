@@ -118,7 +118,7 @@ def test_prior_fills_a_cut_out_region_better_than_stiffness(default_model):
         errors = {}
         for prior in (True, False):
             config = RegistrationConfig(initial_fits=0, prior=prior, prior_components=m.n_components)
-            r = register(m, points, lm, ppm, config)
+            r = register(m, points, lm, ppm, config, convention="vertices")
             errors[prior] = np.linalg.norm(r.vertices - truth, axis=1)[holes].mean()
         ratios.append(errors[True] / errors[False])
     assert np.mean(ratios) <= 0.8
@@ -140,7 +140,7 @@ def test_rigidly_moved_template_registers_exactly(small_model):
     truth = pose.to_camera(m.mean, ppm)
     points, lm = _scan_of(m, truth, ppm, (1200, 1120))
     config = RegistrationConfig(initial_fits=4, landmark_weight=[1.5, 0.5, 0.0], cg_tolerance=1e-8, fit_landmark_weight=3)
-    r = register(m, points, lm, ppm, config)
+    r = register(m, points, lm, ppm, config, convention="vertices")
     err = np.linalg.norm(r.vertices - truth, axis=1)
     assert np.median(err) < 5e-3
     assert err[r.observed].max() < 0.05
@@ -171,7 +171,7 @@ def test_bad_scans_are_refused(small_model, change, message):
         keep[[30, 36, 45]] = True
         lm[~keep] = np.nan
     with pytest.raises(ValueError, match=message):
-        register(m, points, lm, 1.5)
+        register(m, points, lm, 1.5, convention="vertices")
 
 
 @pytest.fixture(scope="module")
@@ -231,7 +231,8 @@ def test_missing_manifest_is_a_clear_error(tmp_path):
 
 
 def test_nicp_steps_can_be_watched_and_stopped(small_model):
-    from d3dmm.registration.register import _ScanFit, nicp_steps, start_fit, usable_landmarks
+    from d3dmm.registration.landmarks import LandmarkTerms
+    from d3dmm.registration.register import _ScanFit, nicp_steps, start_fit
     from d3dmm.registration.scan import Matching, Scan
 
     m = small_model
@@ -240,17 +241,17 @@ def test_nicp_steps_can_be_watched_and_stopped(small_model):
     truth = pose.to_camera(m.instance(m.std[:5]), ppm)
     points, lm = _scan_of(m, truth, ppm, (440, 400))
     c = RegistrationConfig(stiffness=[2.0, 0.5], landmark_weight=[1.0, 0.0], iterations_per_level=3)
-    ids, targets = usable_landmarks(m, points, lm)
+    terms = LandmarkTerms.from_scan(m, points, lm, ppm, "vertices")
     scan, matching = Scan(points, border_px=c.border_px), Matching(10.0, 45.0, reject_border=True, point_to_plane=False)
-    scan_fit = _ScanFit(m, ids, targets, c)
+    scan_fit = _ScanFit(m, terms, c)
     fit = start_fit(m, scan, scan_fit, matching, c)
     before = np.linalg.norm(fit.vertices(m) - truth, axis=1).mean()
-    steps = list(nicp_steps(m, scan, fit, scan_fit, matching, c, ids, targets))
+    steps = list(nicp_steps(m, scan, fit, scan_fit, matching, c))
     assert [(s.level, s.iteration) for s in steps] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
     assert [s.diagnostics["stiffness"] for s in steps] == [2.0] * 3 + [0.5] * 3
     assert np.linalg.norm(steps[-1].vertices - truth, axis=1).mean() < before
     # Stopped after two steps: nothing more is computed.
-    gen = nicp_steps(m, scan, fit, scan_fit, matching, c, ids, targets)
+    gen = nicp_steps(m, scan, fit, scan_fit, matching, c)
     first_two = [next(gen), next(gen)]
     gen.close()
     np.testing.assert_array_equal(first_two[1].vertices, steps[1].vertices)

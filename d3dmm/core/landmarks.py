@@ -22,10 +22,6 @@ MOUTH = OUTER_LIPS + INNER_LIPS
 OUTER_EYE_CORNERS = (36, 45)
 BROWS = RIGHT_BROW + LEFT_BROW
 EYES = RIGHT_EYE + LEFT_EYE
-# Points people annotate where no fixed vertex stays (``[data] landmarks = "annotated"``): the
-# jaw but the chin on the visible outline, the brows on the eyebrow's upper edge, the upper nose
-# bridge on the ridge as seen. Registration leaves them out of annotated data.
-SLIDING = tuple(i for i in JAW if i != 8) + BROWS + NOSE_BRIDGE[:3]
 
 
 def check_landmarks(landmarks, where="landmarks", infinite=None, wrong_shape="expected shape (68, 2), got"):

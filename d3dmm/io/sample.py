@@ -10,6 +10,9 @@ Fields (README.md documents them too):
 - ``landmarks_visible`` (68,) bool
 - ``landmarks_vertices`` (68, 2) float32, optional: the model's landmark vertices projected
   (synthetic samples; ``landmarks`` follow ``[data] landmarks``, which may differ)
+- ``landmark_convention`` str, optional: which convention ``landmarks`` follow, ``vertices``
+  (their model vertices seen) or ``annotated`` (as people click them); files without it
+  predate it (their data set's manifest says, else ``vertices``)
 - ``identity`` str
 - ``pixels_per_mm`` float
 - synthetic samples also: ``depth_complete`` (H, W) float32 (before defects, NaN off
@@ -30,6 +33,8 @@ from d3dmm.io.fileio import NpzReader, save_npz
 from d3dmm.core.landmarks import N_LANDMARKS
 
 SAMPLE_FORMAT_VERSION = 1
+# The conventions a sample's landmarks may follow (registration.landmarks says how each is used).
+LANDMARK_CONVENTIONS = ("vertices", "annotated")
 
 
 @dataclass(eq=False)
@@ -48,6 +53,7 @@ class Sample:
     vertices: np.ndarray | None = None
     landmarks_vertices: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    landmark_convention: str | None = None
 
     @property
     def depth(self):
@@ -91,6 +97,9 @@ class Sample:
         vis = np.asarray(self.landmarks_visible)
         if vis.shape != (N_LANDMARKS,) or vis.dtype != bool:
             raise ValueError(f"{where}: field 'landmarks_visible' must be (68,) bool, got {vis.dtype} {vis.shape}")
+        if self.landmark_convention not in (None,) + LANDMARK_CONVENTIONS:
+            raise ValueError(f"{where}: field 'landmark_convention' must be one of {', '.join(LANDMARK_CONVENTIONS)}, "
+                             f"got {self.landmark_convention!r}")
         if not (np.isfinite(self.pixels_per_mm) and self.pixels_per_mm > 0):
             raise ValueError(f"{where}: field 'pixels_per_mm' must be positive, got {self.pixels_per_mm}")
         if self.depth_complete is not None and np.asarray(self.depth_complete).shape != (h, w):
@@ -121,6 +130,8 @@ def save_sample(sample, path, compress=False):
         "pixels_per_mm": np.array(float(sample.pixels_per_mm)),
         "meta": np.array(json.dumps(sample.meta, sort_keys=True)),
     }
+    if sample.landmark_convention is not None:
+        arrays["landmark_convention"] = np.array(sample.landmark_convention)
     for name in ("depth_complete", "pose", "alpha", "vertices", "landmarks_vertices"):
         value = getattr(sample, name)
         if value is not None:
@@ -185,5 +196,7 @@ def load_sample(path):
         landmarks_vertices=r.get("landmarks_vertices", kind="f", shape=(N_LANDMARKS, 2), optional=True),
         meta=r.json("meta", optional=True) or {},
     )
+    convention = r.get("landmark_convention", kind="U", shape=(), optional=True)
+    sample.landmark_convention = None if convention is None else str(convention)
     sample.validate(str(path))
     return sample
