@@ -15,6 +15,8 @@ $(PY):
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install -q -e '.[photos]'
 	$(PY) -c "import d3dmm._open3d as o; o.open3d()"
+	# The default fitter of `d3dmm fit` (under a minute, cached), so the first fit is quick.
+	$(PY) -c "import d3dmm; d3dmm.Fitter.default()"
 	touch $@
 
 $(TEST_STAMP): $(STAMP)

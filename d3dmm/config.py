@@ -22,15 +22,22 @@ else:  # pragma: no cover
 
 
 def read_toml(path):
-    """Parse a TOML file; a missing or malformed file is a ``ValueError`` naming it."""
+    """Parse a TOML file; a missing, malformed, oversized (``MAX_TOML_BYTES``) or too deeply
+    nested file, or one that is no regular file, is a ``ValueError`` naming it."""
+    from d3dmm.io.fileio import MAX_DEPTH, MAX_TOML_BYTES, check_depth, read_text
+
     path = Path(path)
+    text = read_text(path, MAX_TOML_BYTES, "TOML file")
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        data = tomllib.loads(text)
+    except RecursionError:
+        raise ValueError(f"{path}: not a readable TOML file (nested deeper than {MAX_DEPTH} levels)") from None
+    except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from exc
+    return check_depth(data, path, "TOML file")
+
+
+MAX_MODEL_IDENTITIES = 10_000  # [model] identities: the built-in model's population
 
 
 @dataclass
@@ -47,10 +54,36 @@ class ModelConfig:
 
     def validate(self, where):
         check_positive(where, "identities", self.identities, minimum=3)
+        check_at_most(where, "identities", self.identities, MAX_MODEL_IDENTITIES)
+        check_seed(where, "seed", self.seed)
         check_positive(where, "spacing_mm", self.spacing_mm)
         check_within(where, "spacing_mm", self.spacing_mm, 0.5, 20.0)  # 0.5 mm: about 90k vertices
         if self.components < 0:
             raise ValueError(f"{where} components: expected 0 (all) or a positive count, got {self.components}")
+
+
+# The documented maxima of counts and seeds: far beyond any run this code is for, low enough
+# that a typo (``identities = 1e9``) is refused at once instead of filling memory or never ending.
+MAX_SEED = 2**63 - 1
+MAX_LAMBDA = 1e12
+
+
+def check_at_most(where, key, value, maximum):
+    """Refuse a count above its documented ``maximum``."""
+    if value > maximum:
+        raise ValueError(f"{where} {key}: expected at most {maximum}, got {value}")
+
+
+def check_seed(where, key, value):
+    """Refuse a seed that is negative or beyond 2**63 - 1 (numpy's seeding takes neither)."""
+    if not 0 <= value <= MAX_SEED:
+        raise ValueError(f"{where} {key}: expected a seed in 0..2**63-1, got {value}")
+
+
+def check_lambdas(where, key, values):
+    """Refuse an empty lambda grid or one with a value not in (0, ``MAX_LAMBDA``]."""
+    if not values or any(not 0 < v <= MAX_LAMBDA for v in values):
+        raise ValueError(f"{where} {key}: expected positive values of at most {MAX_LAMBDA:g}, got {values}")
 
 
 def check_within(where, key, value, low, high):

@@ -104,16 +104,17 @@ def test_train_and_fit_commands(tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "face.png"), cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR))
     box = ",".join(str(v) for v in landmark_box(s.landmarks))
     assert main(["fit", str(tmp_path / "face.png"), "--fitter", str(tmp_path / "f.npz"), "--box", box,
-                 "--out", str(tmp_path / "out")]) == 0
+                 "--out", str(tmp_path / "out"), "--outputs", "overlay,mesh,pts,json,depth,npy"]) == 0
     out = tmp_path / "out"
-    for name in ("face.ply", "face.npy", "face_depth.png", "face_depth.json", "face.pts", "face_overlay.png", "face.json"):
-        assert (out / name).is_file(), name
+    assert {p.name for p in out.iterdir()} == {"face.ply", "face.npy", "face_depth.png", "face_depth.json", "face.pts",
+                                               "face_detected.pts", "face_overlay.png", "face_faces.png", "face.json"}
     depth = np.load(out / "face.npy", allow_pickle=False)
     scale = json.loads((out / "face_depth.json").read_text())
-    png = cv2.imread(str(out / "face_depth.png"), cv2.IMREAD_UNCHANGED)
+    png = cv2.imread(str(out / "face_depth.png"), cv2.IMREAD_UNCHANGED)  # the face's neighbourhood, near bright
     valid = png > 0
-    back = scale["offset_mm"] + scale["scale_mm"] * (png[valid].astype(float) - 1)
-    np.testing.assert_allclose(back, depth[valid], atol=scale["scale_mm"])
+    back = scale["far_mm"] - scale["scale_mm"] * (png[valid].astype(float) - 1)
+    part = depth[scale["y0"]:scale["y0"] + png.shape[0], scale["x0"]:scale["x0"] + png.shape[1]]
+    np.testing.assert_allclose(back, part[valid], atol=2 * scale["scale_mm"] + 1e-6)
     assert read_pts(out / "face.pts").shape == (68, 2)
     assert main(["fit", str(tmp_path / "missing.png"), "--fitter", str(tmp_path / "f.npz"), "--out", str(out)]) == 1
     assert "not a readable image" in capsys.readouterr().err

@@ -202,7 +202,9 @@ def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
     assert path.stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(first.cascade.stages[0].w, again.cascade.stages[0].w)
     assert again.meta.default_fitter.targets == "synthetic ground truth"
-    assert again.meta.start == CascadeStart("landmark_fit", 2.0) and again.meta.lambdas == {}
+    # The annotation world (issue 22): the contour-aware start with the recipe's noise.
+    assert again.meta.start == CascadeStart("landmark_contour_fit", df.CASCADE.start_sigma_mm) and again.meta.lambdas == {}
+    assert again.cascade.n_shape == df.CASCADE.shape_components == 40
 
 
 def test_patch_cells_are_mean_grey_levels():
@@ -490,7 +492,7 @@ def test_the_typed_metadata_round_trips_and_version_2_files_still_load(trained, 
      "meta field 'box_corrections.haar.scale': expected 2 numbers, got 1"),
     (lambda m: m.pop("lambdas"), "meta field 'lambdas': missing"),
     (lambda m: m.update(landmark_lambda=64.0), "meta field 'landmark_lambda': unknown field"),
-    (lambda m: m["detector"].update(size="96"), "meta field 'detector.size': expected an integer >= 1, got '96'"),
+    (lambda m: m["detector"].update(size="96"), "meta field 'detector.size': expected an integer >= 8, got '96'"),
 ])
 def test_a_fitter_file_whose_metadata_does_not_parse_is_refused_naming_the_field(trained, tmp_path, edit, message):
     fitter, _, _ = trained

@@ -63,7 +63,7 @@ def test_sample_round_trip(tmp_path):
         ({"landmarks_visible": np.zeros(68, np.int8)}, "field 'landmarks_visible' has dtype int8"),
         ({"format_version": np.array(99)}, "format_version' is 99"),
         ({"pose": np.array([np.nan] * 7)}, "field 'pose' has non-finite values"),
-        ({"meta": np.array("{not json")}, "field 'meta' is not valid JSON"),
+        ({"meta": np.array("{not json")}, "field 'meta': not a readable JSON string"),
     ],
 )
 def test_bad_sample_fields(tmp_path, change, message):

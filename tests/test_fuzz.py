@@ -252,6 +252,27 @@ def test_abs_files(files):
     _text_case(files, "a.abs", read_abs, alphabet="0123456789.-e rowscolumnpixels(flagXYZ):\n")
 
 
+def test_landmark_mappings(files):
+    from d3dmm.io.model_io import read_landmark_mapping
+
+    (files / "m.toml").write_text("[landmark_mappings]\n1 = 0\n37 = 5\n\"68\" = 99\n")
+    _text_case(files, "m.toml", lambda p: read_landmark_mapping(p, 100), alphabet='[]_landmrkpig"=0123456789 +-.\n')
+
+
+def test_region_files(files):
+    from d3dmm.io.model_io import read_region_file
+
+    (files / "r.json").write_text('{"face": [0, 1, 2], "eyes": [5]}')
+    _text_case(files, "r.json", lambda p: read_region_file(p, 100), alphabet='{}[]":,0123456789 facey-.e')
+
+
+def test_settings_files(files):
+    from d3dmm.io.dataset import read_settings
+
+    (files / "settings.json").write_text(json.dumps({"data": "x", "model": "ab", "registration": {"a": [1, 2.5]}}))
+    _text_case(files, "settings.json", read_settings, alphabet='{}[]":,0123456789 datmoelrgisn-.e')
+
+
 TOML_VALUES = st.one_of(st.integers(-10**9, 10**9), st.floats(), st.booleans(), st.text(max_size=6),
                         st.lists(st.one_of(st.integers(-5, 5), st.floats(-5, 5), st.text(max_size=3)), max_size=3))
 

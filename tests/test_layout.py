@@ -52,9 +52,27 @@ def _imports(name, path, is_package, known):
     return found
 
 
+# The one import across the layers' rules, made lazily inside a function: ``Fitter.default()``
+# builds the default fitter through training when the cache has none (issue 22); the graph
+# leaves it out, and the test below checks that it stays inside a function.
+LAZY_BUILD = ("d3dmm.fit.fitter", "d3dmm.training.default_fitter")
+
+
 def _graph():
     modules = _modules()
-    return {name: _imports(name, path, pkg, modules) for name, (path, pkg) in modules.items()}
+    graph = {name: _imports(name, path, pkg, modules) for name, (path, pkg) in modules.items()}
+    graph[LAZY_BUILD[0]].discard(LAZY_BUILD[1])
+    return graph
+
+
+def test_the_default_fitter_build_is_imported_lazily():
+    path, _ = _modules()[LAZY_BUILD[0]]
+    tree = ast.parse(path.read_text())
+    top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+    assert not any((n.module if isinstance(n, ast.ImportFrom) else n.names[0].name).startswith("d3dmm.training")
+                   for n in top)
+    # It is there, in a function: the graph leaves out a real import, not a stale name.
+    assert LAZY_BUILD[1] in _imports(LAZY_BUILD[0], path, False, _modules())
 
 
 def _cycle(graph, nodes):

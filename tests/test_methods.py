@@ -9,7 +9,7 @@ import pytest
 
 from d3dmm.training.config import load_config
 from d3dmm.core.pose import WeakPerspectivePose
-from d3dmm.fit.result import FitResult
+from d3dmm.fit.result import OUTPUTS, FitResult
 from d3dmm.fit.landmark_fit import mean_shape_fit
 from d3dmm.training.cascade import learn_stages
 from d3dmm.training.crossval import bootstrap_ratio, crossval, summarise
@@ -160,7 +160,7 @@ def test_fit_result_survives_save_load_and_pickle(small_model, tmp_path):
     history_pose = np.stack([pose.full_vector, pose.full_vector])
     result = FitResult(alpha, pose, small_model, lm, history_alpha, history_pose, method="test")
     image = np.full((240, 320), 0.5)
-    written = result.save(tmp_path / "fit", image, info={"image": "x.png"})
+    written = result.save(tmp_path / "fit", image, info={"image": "x.png"}, outputs=OUTPUTS)
     assert {p.name for p in written} == {"fit.ply", "fit.npy", "fit_depth.png", "fit_depth.json", "fit_overlay.png",
                                          "fit.pts", "fit.json"}
     back = FitResult.load(tmp_path / "fit", small_model)

@@ -149,7 +149,7 @@ def test_bad_mff_settings_are_named():
     with pytest.raises(ValueError, match=r"c: \[mff\] levels and iterations: expected lists of the same non-zero "
                                          r"length, got 3 and 2"):
         config_from_dict({"mff": {"iterations": [2, 2]}}, "c")
-    with pytest.raises(ValueError, match=r"c: \[mff\] levels: expected whole numbers >= 1, got \[1.5, 1.0\]"):
+    with pytest.raises(ValueError, match=r"c: \[mff\] levels: expected whole numbers in 1..64, got \[1.5, 1.0\]"):
         config_from_dict({"mff": {"levels": [1.5, 1], "iterations": [2, 2]}}, "c")
     with pytest.raises(ValueError, match=r"c: \[evaluation\] slow_subset: expected 0 \(every sample\) or a positive "
                                          r"count, got -1"):

@@ -19,6 +19,9 @@ from d3dmm.fit.face_detector import FACE_DETECTORS, make_face_detector
 
 MIN_MATCHED = 5  # renders with a detected face below which no correction is stored
 SIZE_RANGE = (0.6, 2.0)  # a detection's width over the landmark box's, to count as the face
+# Detectors too slow to run on a hundred renders at training time (seconds each on a CPU): their
+# boxes go to the fitter's own landmarker uncorrected.
+NOT_CORRECTED = ("dlib-cnn",)
 
 
 def learn_box_corrections(samples, n_images=100, seed=0):
@@ -43,10 +46,14 @@ def learn_box_corrections(samples, n_images=100, seed=0):
     pick = rng.choice(len(samples), min(n_images, len(samples)), replace=False)
     out = {}
     for name in FACE_DETECTORS:
+        if name in NOT_CORRECTED:
+            continue
         try:
             detector = make_face_detector(name)
         except ValueError:
             continue  # not installed
+        if getattr(detector, "confident", None) is not None:
+            detector.confident = None  # its CNN check only drops false faces, which matching drops here
         rows = []
         for i in pick:
             truth = landmark_box(samples[i].landmarks)

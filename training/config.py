@@ -10,18 +10,35 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from d3dmm.config import ModelConfig, check_positive, check_within, read_sections, read_toml
+from d3dmm.config import (ModelConfig, check_at_most, check_lambdas, check_positive, check_seed, check_within,
+                          read_sections, read_toml)
 from d3dmm.registration.config import RegistrationConfig
 
 DEFECT_LEVELS = ("none", "typical", "hard")
 LANDMARK_CONVENTIONS = ("vertices", "annotated")
 
 
+# The documented maxima of counts (README "Configuration"), per section and key.
+MAXIMA = {"data": {"identities": 100_000, "samples_per_identity": 100, "samples": 1_000_000},
+          "cascade": {"stages": 100, "detector_stages": 100, "augmentations": 100, "detector_perturbations": 100,
+                      "shape_components": 1000, "min_identities": 100_000, "min_samples": 1_000_000},
+          "evaluation": {"folds": 100, "lambda_samples": 100_000, "bootstrap": 100_000, "register_jobs": 256,
+                         "fold_jobs": 256, "slow_subset": 1_000_000},
+          "mff": {"shape_components": 1000, "albedo_components": 1000, "vertices": 1_000_000}}
+
+
+def check_maxima(section, where, obj):
+    """Refuse every count of ``section`` above its documented maximum (``MAXIMA``)."""
+    for key, most in MAXIMA[section].items():
+        if hasattr(obj, key):
+            check_at_most(where, key, getattr(obj, key), most)
+
+
 # The documented range of each numeric [data] key that has one.
 _DATA_RANGES = {"height": (64, 8192), "width": (64, 8192), "pixels_per_mm": (0.05, 20.0), "scale_jitter": (0.0, 0.5),
                 "yaw_deg": (0.0, 90.0), "pitch_deg": (0.0, 90.0), "roll_deg": (0.0, 180.0),
                 "annotator_jitter": (0.0, 0.5), "annotator_bias": (0.0, 0.5), "specular": (0.0, 1.0),
-                "albedo_detail": (0.0, 0.5)}
+                "albedo_detail": (0.0, 0.5), "depth_noise_mm": (0.0, 10.0), "detail_mm": (0.0, 10.0)}
 
 
 @dataclass
@@ -73,6 +90,10 @@ class DataConfig:
             raise ValueError(f"{where} landmarks: expected one of {', '.join(LANDMARK_CONVENTIONS)}, got {self.landmarks!r}")
         if self.defects not in DEFECT_LEVELS:
             raise ValueError(f"{where} defects: expected one of {DEFECT_LEVELS}, got {self.defects!r}")
+        check_maxima("data", where, self)
+        check_at_most(where, "identities * samples_per_identity", self.identities * self.samples_per_identity,
+                      MAXIMA["data"]["samples"])
+        check_seed(where, "seed", self.seed)
 
 
 @dataclass
@@ -113,8 +134,9 @@ class CascadeConfig:
             raise ValueError(f"{where} start_sigma_mm: expected a value > 0, got {self.start_sigma_mm}")
         if not 0 < self.held_out_fraction < 1:
             raise ValueError(f"{where} held_out_fraction: expected a value in (0, 1), got {self.held_out_fraction}")
-        if not self.lambdas or any(v <= 0 for v in self.lambdas):
-            raise ValueError(f"{where} lambdas: expected positive values, got {self.lambdas}")
+        check_lambdas(where, "lambdas", self.lambdas)
+        check_maxima("cascade", where, self)
+        check_seed(where, "seed", self.seed)
         from d3dmm.fit.features import FEATURES
 
         if self.features not in FEATURES:
@@ -145,16 +167,16 @@ class EvaluationConfig:
     def validate(self, where):
         if self.folds < 2:
             raise ValueError(f"{where} folds: expected at least 2, got {self.folds}")
-        if not self.landmark_lambdas or any(v <= 0 for v in self.landmark_lambdas):
-            raise ValueError(f"{where} landmark_lambdas: expected positive values, got {self.landmark_lambdas}")
+        check_lambdas(where, "landmark_lambdas", self.landmark_lambdas)
         check_positive(where, "lambda_samples", self.lambda_samples)
         check_positive(where, "bootstrap", self.bootstrap)
-        if not self.eos_lambdas or any(v <= 0 for v in self.eos_lambdas):
-            raise ValueError(f"{where} eos_lambdas: expected positive values, got {self.eos_lambdas}")
+        check_lambdas(where, "eos_lambdas", self.eos_lambdas)
         check_positive(where, "register_jobs", self.register_jobs)
         check_positive(where, "fold_jobs", self.fold_jobs)
         if self.slow_subset < 0:
             raise ValueError(f"{where} slow_subset: expected 0 (every sample) or a positive count, got {self.slow_subset}")
+        check_maxima("evaluation", where, self)
+        check_seed(where, "seed", self.seed)
 
 
 @dataclass
@@ -186,8 +208,9 @@ class MffConfig:
                              f"got {len(self.levels)} and {len(self.iterations)}")
         for key in ("levels", "iterations"):
             values = getattr(self, key)
-            if any(v < 1 or v != int(v) for v in values):
-                raise ValueError(f"{where} {key}: expected whole numbers >= 1, got {values}")
+            if any(v < 1 or v > 64 or v != int(v) for v in values):
+                raise ValueError(f"{where} {key}: expected whole numbers in 1..64, got {values}")
+        check_maxima("mff", where, self)
 
 
 @dataclass

@@ -9,7 +9,6 @@ resumes with the folds still missing.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -20,8 +19,8 @@ from tqdm import tqdm
 
 from d3dmm.fit.canonical import landmark_box
 from d3dmm.io.dataset import Dataset, guard_settings
-from d3dmm.io.fileio import save_npz, write_json, write_text
-from d3dmm.io.model_io import load_model_npz
+from d3dmm.io.fileio import read_json, save_npz, write_json, write_text
+from d3dmm.io.model_io import load_model_npz, model_fingerprint
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.evaluation.protocol import SampleScorer
 from d3dmm.io.sample import load_image_and_landmarks, load_sample
@@ -225,6 +224,12 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
     classes, skipped = resolve(config.evaluation.methods, have_targets=targets_dir is not None)
     data = Dataset(data_dir, targets_dir)
     model = fitter.model
+    own, fitter_model = data.model_fingerprint(), model_fingerprint(model)
+    if own is not None and own != fitter_model:  # its ground truth and regions are of another model
+        raise ValueError(f"{data_dir}: a data set made with the model of fingerprint {own}, the fitter's model is "
+                         f"{fitter_model}; evaluate the fitter on data of its own model")
+    if targets_dir is not None:
+        data.check_targets(fitter_model)
     methods = [cls(model, config).from_fitter(fitter) for cls in classes]
     quick = [m for m in methods if not m.slow]
     slow = slow_subset(len(data.entries), config.evaluation.slow_subset, config.evaluation.seed)
@@ -378,10 +383,14 @@ def report_markdown(summary, title, figures=(), skipped=None, notes=()):
 def _fold_rows(path):
     """A finished fold's rows, or None when its file is missing or unreadable (redone)."""
     try:
-        rows = json.loads(path.read_text())["samples"]
-    except (OSError, ValueError, KeyError, TypeError):
+        rows = read_json(path, "fold file")["samples"]
+    except (ValueError, KeyError, TypeError):
         return None
-    return rows if isinstance(rows, list) else None
+    if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
+        return None
+    # write_json stores NaN (a region without a complete depth to score) as null: NaN again for the means.
+    return [{k: {key: np.nan if value is None else value for key, value in v.items()} if isinstance(v, dict) else v
+             for k, v in row.items()} for row in rows]
 
 
 def crossval(config, out, progress=True):
@@ -442,8 +451,20 @@ def crossval(config, out, progress=True):
                                       "skipped_methods": skipped})
     write_text(out / "report.md", report_markdown(
         result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds", figures,
-        skipped, _method_notes(model, config, names)))
+        skipped, _method_notes(model, config, names) + _target_notes(summary)))
     return result
+
+
+def _target_notes(registration):
+    """The registration targets' distance to the synthetic truth, for the report (none for real scans)."""
+    if registration.get("mean_target_error_all_mm") is None:
+        return []
+    return [f"Targets (registration from `{registration.get('landmark_source')}` landmarks, convention "
+            f"`{registration.get('landmark_convention')}`): the fitted targets lie "
+            f"{registration['mean_target_error_all_mm']:.2f} mm from the synthetic truth on average over every vertex, "
+            f"{registration['mean_target_error_all_p95_mm']:.2f} mm at the 95th percentile (mean over scans), "
+            f"{registration['worst_target_error_all_mm']:.2f} mm on the worst scan (its mean) "
+            f"(`targets/summary.json`)."]
 
 
 def _method_notes(model, config, names):

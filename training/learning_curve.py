@@ -9,7 +9,6 @@ it finishes, so a long run resumes with the sizes still missing (``d3dmm learnin
 from __future__ import annotations
 
 import copy
-import json
 from dataclasses import asdict
 from pathlib import Path
 
@@ -17,10 +16,11 @@ import numpy as np
 from tqdm import tqdm
 
 from d3dmm.io.dataset import Dataset, guard_settings
-from d3dmm.io.fileio import write_json
+from d3dmm.io.fileio import read_json, write_json
 from d3dmm.io.model_io import load_model_npz
 from d3dmm.io.targets import load_target
 
+from .config import MAXIMA
 from .crossval import run_fold, summarise
 from .methods.registry import REGIONS, label, ordered, resolve
 
@@ -34,6 +34,10 @@ def check_sizes(sizes, minimum=2):
     if not sizes or sizes[0] < minimum:
         raise ValueError(f"learning curve sizes: expected training identity counts of at least {minimum} "
                          f"([cascade] min_identities, min_samples), got {sizes}")
+    most = MAXIMA["data"]["identities"]
+    if sizes[-1] > most:
+        raise ValueError(f"learning curve sizes: expected training identity counts of at most {most} "
+                         f"([data] identities), got {sizes[-1]}")
     return sizes
 
 
@@ -69,6 +73,7 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
     config = copy.deepcopy(config)
     config.data.identities = sizes[-1] + test_identities
     config.data.samples_per_identity = 1
+    config.data.validate("learning curve (--sizes plus --test-identities): [data]")
     # More sizes may be added to a run; other data or test settings may not.
     guard_settings(out / "settings.json", {"config": asdict(config), "test_identities": test_identities},
                    f"{out} holds a learning curve with other settings (the largest size and the test identities "
@@ -101,7 +106,7 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
             write_json(path, {"identities": n, "summary": summarise(rows, config.evaluation.bootstrap,
                                                                     config.evaluation.seed, record["methods"]),
                               "test_samples": len(rows), "cascade_stage_errors": record["cascade_stage_errors"]})
-        points.append(json.loads(path.read_text()))
+        points.append(read_json(path, "learning curve point"))
     write_json(out / "learning_curve.json", {"points": points, "test_identities": test_identities})
     plot_learning_curve(points, out / "learning_curve.png")
     return points

@@ -10,16 +10,15 @@ and a rerun keeps what is already written (resume after a kill).
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
-from d3dmm.io.fileio import write_json
-from d3dmm.io.model_io import save_model_npz
-from d3dmm.io.models import cached_model
+from d3dmm.io.fileio import read_json, write_json
+from d3dmm.io.model_io import model_fingerprint, save_model_npz
+from d3dmm.io.models import cached_model, load_model
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.render.renderer import MeshRenderer
 from d3dmm.io.sample import Sample, load_sample, save_sample
@@ -115,6 +114,7 @@ def make_sample(model, identities, data, index):
         alpha=face.alpha,
         vertices=camera_vertices,
         landmarks_vertices=landmarks_vertices.astype(np.float32),
+        landmark_convention=data.landmarks,
         meta={
             "index": index,
             "identity_index": identity_index,
@@ -140,23 +140,66 @@ def _complete_meta(path):
         return None
 
 
-def _generate(out, model_path, data_dict, indices, previews, single_thread):
+def made_with(fingerprint, data_dict):
+    """What a sample records of the run that made it (its meta's ``made_with``): the data set
+    seed, the model's fingerprint and the ``[data]`` settings. A resumed run keeps a sample
+    only when they are its own."""
+    return {"seed": data_dict["seed"], "model": fingerprint, "data": data_dict}
+
+
+def check_kept_samples(out, n_samples, made):
+    """Refuse a directory whose samples another run made (another seed, model or ``[data]``),
+    before any work: resuming must not mix two data sets. Samples that record no run (an
+    older d3dmm) or do not load are made again."""
+    from d3dmm.io.fileio import NpzReader
+
+    for index in range(n_samples):
+        path = _sample_path(out, index)
+        if not path.exists():
+            continue
+        try:
+            meta = NpzReader(path, fields=("meta",)).json("meta", optional=True)
+        except ValueError:
+            continue  # unreadable: made again
+        recorded = meta.get("made_with") if isinstance(meta, dict) else None
+        if recorded is None or recorded == made:
+            if isinstance(meta, dict) and meta.get("index", index) != index:
+                raise ValueError(f"{path}: sample {meta.get('index')!r} of its data set, at the place of sample "
+                                 f"{index}; use a new --out directory")
+            continue
+        recorded = recorded if isinstance(recorded, dict) else {}
+        if recorded.get("seed") != made["seed"]:
+            what = f"seed {recorded.get('seed')!r}, this run's is {made['seed']!r}"
+        elif recorded.get("model") != made["model"]:
+            what = f"the model of fingerprint {recorded.get('model')}, this run's is {made['model']}"
+        else:
+            data = recorded.get("data") if isinstance(recorded.get("data"), dict) else {}
+            keys = sorted(k for k in made["data"] if data.get(k) != made["data"][k])
+            what = f"other [data] settings ({', '.join(keys) or 'unknown'})"
+        raise ValueError(f"{path}: made by an earlier run with {what}; use a new --out directory")
+
+
+def _generate(out, model_path, data_dict, indices, previews, single_thread, made=None):
     data = DataConfig(**data_dict)
     model = cached_model(model_path)
     # One BLAS thread everywhere: a matrix product's bits must not depend on -j.
     with worker_task(single_thread, one_blas_thread=True):  # single_thread: in a pool's worker process
-        return _generate_chunk(out, model, data, indices, previews)
+        return _generate_chunk(out, model, data, indices, previews, made)
 
 
-def _generate_chunk(out, model, data, indices, previews):
+def _generate_chunk(out, model, data, indices, previews, made=None):
     identities = IdentitySource(model, data.seed, data.detail_mm, data.albedo_detail)
     results = []
     for index in indices:
         path = _sample_path(out, index)
         try:
             meta = _complete_meta(path)  # a sample left corrupt by an earlier crash is made again
+            if meta is not None and made is not None and meta.get("made_with") != made:
+                meta = None  # made by an older d3dmm, which recorded no run (check_kept_samples refuses others')
             if meta is None:
                 sample = make_sample(model, identities, data, index)
+                if made is not None:
+                    sample.meta["made_with"] = made
                 save_sample(sample, path, compress=data.compress)
                 meta = sample.meta
                 if previews:
@@ -222,14 +265,22 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     manifest_path = out / "manifest.json"
     n_samples = data.identities * data.samples_per_identity
     data_dict = asdict(data)
-    if manifest_path.is_file():
-        old = json.loads(manifest_path.read_text())
-        if old.get("data") != data_dict:
+    if manifest_path.exists():
+        old = read_json(manifest_path, "manifest")
+        if not isinstance(old, dict) or old.get("data") != data_dict:
             raise ValueError(f"{manifest_path}: this directory holds a data set made with other [data] settings; "
                              "use a new --out directory")
     if model is None:
         model, model_source = model_from_config(config.model)
+    fingerprint = model_fingerprint(model)
     model_path = out / "model.npz"
+    if model_path.exists():
+        kept = model_fingerprint(load_model(model_path))
+        if kept != fingerprint:
+            raise ValueError(f"{model_path}: this directory holds a data set of another model (fingerprint {kept}) "
+                             f"than the one given ({fingerprint}); use a new --out directory")
+    made = made_with(fingerprint, data_dict)
+    check_kept_samples(out, n_samples, made)
     if not model_path.is_file():
         save_model_npz(model, model_path)
     start = time.perf_counter()
@@ -239,7 +290,7 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     chunks = [list(range(i, min(i + chunk, n_samples))) for i in range(0, n_samples, chunk)]
     results = []
     jobs = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
-        delayed(_generate)(str(out), str(model_path), data_dict, c, previews, n_jobs != 1) for c in chunks
+        delayed(_generate)(str(out), str(model_path), data_dict, c, previews, n_jobs != 1, made) for c in chunks
     )
     with tqdm(total=n_samples, desc="synth", unit="sample", disable=not progress) as bar:
         for part in jobs:
@@ -253,7 +304,7 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
         "format_version": DATASET_FORMAT_VERSION,
         "data": data_dict,
         "model": {"file": "model.npz", "source": model_source, "metadata": model.metadata,
-                  "n_vertices": model.n_vertices, "n_components": model.n_components},
+                  "n_vertices": model.n_vertices, "n_components": model.n_components, "fingerprint": fingerprint},
         "n_samples": n_samples,
         "n_identities": data.identities,
         "samples": [

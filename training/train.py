@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 
@@ -59,8 +60,12 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
     from d3dmm.core.pose import WeakPerspectivePose
 
     data = Dataset(data_dir, targets_dir)
+    fingerprint = None if model is None else model_fingerprint(model)
     if targets_dir is not None:
-        data.check_targets(None if model is None else model_fingerprint(model))
+        data.check_targets(fingerprint)
+    elif fingerprint is not None:
+        check_samples_model(data, fingerprint)
+    settings = data.manifest.get("data")
     samples, targets = [], []
     for entry in tqdm(data.entries, desc="load", unit="sample", disable=not progress):
         file = data.sample_path(entry)
@@ -77,13 +82,16 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
             sample = load_sample(file)
             if sample.alpha is None or sample.pose is None:
                 raise ValueError(f"{entry['file']}: no ground truth; pass the registration targets (--targets)")
+            _check_sample_of(file, entry, sample.identity, sample.meta.get("made_with"), settings, fingerprint)
             alpha = sample.alpha
         if model is not None and alpha.size > model.n_components:
             raise ValueError(f"{path if targets_dir is not None else file}: {alpha.size} shape coefficients, the model "
                              f"has {model.n_components}")
         if targets_dir is not None:
             targets.append((t.alpha, t.pose))
-            samples.append(TrainingImage(*load_image_and_landmarks(file), path=file))
+            image = TrainingImage(*load_image_and_landmarks(file), path=file)
+            _check_sample_of(file, entry, image.identity)
+            samples.append(image)
         else:
             targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
             samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity, path=file))
@@ -92,7 +100,33 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
     return samples, targets
 
 
-def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift, n_shape, start):
+def check_samples_model(data, fingerprint):
+    """Refuse training on a data set's ground truth with another model than the one it was
+    made with: its coefficients are of that model (register the data with this one)."""
+    own = data.model_fingerprint()
+    if own is not None and own != fingerprint:
+        raise ValueError(f"{data.path}: samples made with another model (fingerprint {own}) than the one given "
+                         f"({fingerprint}); their ground truth is of that model: pass --targets registered with "
+                         "this one")
+
+
+def _check_sample_of(file, entry, identity, made=None, settings=None, fingerprint=None):
+    """Refuse a sample file that is not its manifest entry's: of another identity, or (its
+    meta's ``made_with``) of another data set or model, as a file linked from elsewhere is."""
+    if identity != entry["identity"]:
+        raise ValueError(f"{file}: a sample of identity {identity!r}, but the manifest's entry is of "
+                         f"{entry['identity']!r} (a file of another data set?)")
+    if not isinstance(made, dict):
+        return
+    if isinstance(settings, dict) and made.get("data") != settings:
+        raise ValueError(f"{file}: made with other [data] settings (seed {made.get('seed')!r}) than its data set's "
+                         f"(seed {settings.get('seed')!r}): a file of another data set?")
+    if fingerprint is not None and made.get("model") != fingerprint:
+        raise ValueError(f"{file}: made with another model (fingerprint {made.get('model')}) than the one given "
+                         f"({fingerprint}); pass --targets registered with this one")
+
+
+def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shift, n_shape, start, progress=False):
     """Augmented starts: per sample, ``n`` disturbed boxes, detected landmarks, and the
     cascade's start from them (:func:`d3dmm.fit.landmark_fit.cascade_start`, ``start`` a
     :class:`d3dmm.fit.fitter_meta.CascadeStart`).
@@ -102,7 +136,7 @@ def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shif
     list of (sample index, landmarks (68, 2), ((n_shape,) float std, WeakPerspectivePose))
     """
     out = []
-    for i, s in enumerate(samples):
+    for i, s in enumerate(tqdm(samples, desc="cascade starts", unit="image", disable=not progress)):
         box = landmark_box(s.landmarks[detector.indices])
         for _ in range(n):
             lm = detector.detect(s.image, disturb_box(box, rng, box_scale, box_shift))
@@ -160,11 +194,14 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
     rng = np.random.default_rng(c.seed)
     t0 = time.perf_counter()
     if detector is None:
+        if progress:
+            print(f"training the landmark detector on {len(samples)} images", file=sys.stderr)
         detector, detector_report = train_detector(samples, c)
     t1 = time.perf_counter()
     k = min(c.shape_components, model.n_components)
     start = CascadeStart(c.start, c.start_sigma_mm)
-    starts = initialisations(model, detector, samples, c.augmentations, rng, c.box_scale, c.box_shift, k, start)
+    starts = initialisations(model, detector, samples, c.augmentations, rng, c.box_scale, c.box_shift, k, start,
+                             progress=progress)
     t2 = time.perf_counter()
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
                              features=c.features, updater=c.updater, per_parameter=c.per_parameter,
@@ -188,7 +225,7 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
     return Fitter(model, detector, trainer.cascade_, meta), report
 
 
-def train_complete_fitter(model, samples, targets, config, baselines=(), progress=True):
+def train_complete_fitter(model, samples, targets, config, baselines=(), progress=True, box_correction_images=100):
     """:func:`train_fitter`, then what a fitter file holds besides its learners: each face
     detector's box correction (:func:`d3dmm.training.box_correction.learn_box_corrections`,
     for photographs) and the baselines' lambdas (:func:`choose_baseline_lambdas`, for
@@ -208,6 +245,9 @@ def train_complete_fitter(model, samples, targets, config, baselines=(), progres
         of ``[evaluation] lambda_samples`` samples is fitted by each with every value of its
         grid and scored against its depth.
 
+    box_correction_images : int
+        Renders the box corrections are learned on (the default fitter's first use takes fewer).
+
     Returns
     -------
     fitter : Fitter
@@ -219,7 +259,7 @@ def train_complete_fitter(model, samples, targets, config, baselines=(), progres
 
     fitter, report = train_fitter(model, samples, targets, config.cascade, progress=progress)
     t0 = time.perf_counter()
-    corrections = learn_box_corrections(samples, seed=config.cascade.seed)
+    corrections = learn_box_corrections(samples, n_images=box_correction_images, seed=config.cascade.seed)
     t1 = time.perf_counter()
     lambdas = choose_baseline_lambdas(model, samples, targets, fitter.detector, config, baselines, progress)
     t2 = time.perf_counter()

@@ -58,7 +58,7 @@ def _cmd_synth(args):
         value = getattr(args, key)
         if value is not None:
             setattr(data, key, value)
-    data.validate("command line")
+    data.validate("command line [data]")
     from d3dmm.training.synth import synthesize
 
     model, source = _model(args, config)
@@ -96,6 +96,8 @@ def _cmd_register(args):
     config = load_config(args.config)
     from d3dmm.registration.batch import register_dataset
 
+    if args.landmark_source is not None:
+        config.registration.landmark_source = args.landmark_source
     model, source = _model(args, config, default=_dataset_model(args.data))
     summary = register_dataset(args.data, args.out, model=model, config=config.registration, n_jobs=args.jobs,
                                scheduler=args.scheduler, model_source=source)
@@ -159,7 +161,6 @@ def _cmd_fit(args):
     from d3dmm.fit.fitter import Fitter, NoFaceError
     from d3dmm.io.image_io import check_image_file, read_image
     from d3dmm.fit.landmarker import make_landmarker
-    from d3dmm.io.pts import write_pts
 
     box = None
     if args.box:
@@ -181,14 +182,22 @@ def _cmd_fit(args):
             print(f"{path}: error: {exc}", file=sys.stderr)
     if not images:
         return EXIT_FAILED
+    from d3dmm.fit.face_detector import check_min_face
+    from d3dmm.fit.result import check_outputs
+
+    from .fit_outputs import check_earlier, plan_names, write_photo
+
+    outputs = check_outputs(args.outputs.split(",")) if args.outputs else DEFAULT_FIT_OUTPUTS
+    if args.min_face is not None:
+        check_min_face(args.min_face)
+    # Every file's name before anything is written (fit_outputs: the rule for names that clash).
+    names = plan_names(images)
     if args.fitter:
         fitter = Fitter.load(args.fitter)
     else:
-        from d3dmm.training.default_fitter import default_fitter
-
-        fitter = default_fitter()
-    if args.face_detector:
-        fitter.face_detector = make_face_detector(args.face_detector)
+        fitter = Fitter.default()
+    if args.face_detector or args.min_face is not None:
+        fitter.face_detector = make_face_detector(args.face_detector, min_face=args.min_face)
     out = Path(args.out)
     no_face = 0
     # A sample file's box is the landmark box the fitter's own detector learned; a photo's
@@ -200,12 +209,10 @@ def _cmd_fit(args):
             landmarkers[kind] = make_landmarker(name, fitter.detector)
         return landmarkers[kind]
 
-    from d3dmm.io.fileio import output_stems
-
-    for path, rel in zip(images, output_stems(images)):
+    for path, rel in zip(images, names):
         stem = out / rel
         try:
-            _check_earlier_output(stem, path)
+            check_earlier(stem, path)
             image_box = box
             truth = ""
             if str(path).endswith(".npz"):
@@ -228,20 +235,20 @@ def _cmd_fit(args):
             if image_box is not None:
                 faces = [(None, fitter.fit(image, box=image_box))]
             else:
-                faces = fitter.fit_faces(image, max_faces=None if args.face is not None else args.max_faces)
+                found = fitter.detect_faces(image)
+                cap = args.max_faces or MAX_FACES
+                if args.face is None and args.max_faces is None and len(found) > cap:
+                    print(f"{path}: {len(found)} faces found; the {cap} best-scoring are fitted, {len(found) - cap} "
+                          f"left (--max-faces K to choose)", file=sys.stderr)
+                faces = fitter.fit_faces(image, max_faces=None if args.face is not None else cap, faces=found)
                 if args.face is not None:
                     if args.face >= len(faces):
                         raise ValueError(f"--face {args.face}: the face detector found {len(faces)} face(s)")
                     faces = [faces[args.face]]
+            info = {"image": str(path), "image_path": os.path.abspath(path),
+                    "landmarker": getattr(fitter.landmarker, "name", "?")}
+            write_photo(stem, image, faces, outputs, info, getattr(fitter.face_detector, "name", "?"))
             for k, (face, result) in enumerate(faces):
-                name = stem if len(faces) == 1 else stem.with_name(f"{stem.name}_face{k}")
-                info = {"image": str(path), "image_path": os.path.abspath(path),
-                        "landmarker": getattr(fitter.landmarker, "name", "?")}
-                if face is not None:
-                    info.update(box=list(face.box), score=face.score,
-                                face_detector=getattr(fitter.face_detector, "name", "?"))
-                result.save(name, image, info=info)
-                write_pts(name.with_name(name.name + "_detected.pts"), result.initial_landmarks, allow_nan=True)
                 yaw, pitch, roll = result.yaw_pitch_roll
                 which = "" if len(faces) == 1 else f" face {k} (score {face.score:.2f})"
                 print(f"{path}{which}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f}{truth}")
@@ -254,18 +261,10 @@ def _cmd_fit(args):
     return EXIT_FAILED if failed else EXIT_NO_FACE if no_face else 0
 
 
-def _check_earlier_output(stem, path):
-    """Refuse to write over an earlier run's output of another input (a rerun of the same
-    input replaces its own)."""
-    for name in (stem, stem.with_name(f"{stem.name}_face0")):
-        record = name.with_name(name.name + ".json")
-        if record.is_file():
-            try:
-                earlier = json.loads(record.read_text()).get("image_path")
-            except (OSError, ValueError, AttributeError):
-                earlier = None
-            if earlier is not None and earlier != os.path.abspath(path):
-                raise ValueError(f"{record}: the output of {earlier} from an earlier run; use another --out")
+# d3dmm fit's outputs unless --outputs says otherwise, and its cap on faces per photo unless
+# --max-faces is given (said when reached: a crowd, or a texture the detector takes for faces).
+DEFAULT_FIT_OUTPUTS = frozenset({"overlay", "mesh", "pts", "json"})
+MAX_FACES = 100
 
 
 def _cmd_crossval(args):
@@ -319,9 +318,10 @@ def build_parser():
     _add_config(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (reruns resume)")
     _add_model(p, "the built-in model of [model]")
-    p.add_argument("--identities", type=int, help="number of identities (overrides [data])")
-    p.add_argument("--samples-per-identity", type=int, dest="samples_per_identity", help="samples per identity")
-    p.add_argument("--seed", type=int, help="data set seed")
+    p.add_argument("--identities", type=_int_at_least(1), help="number of identities (overrides [data])")
+    p.add_argument("--samples-per-identity", type=_int_at_least(1), dest="samples_per_identity",
+                   help="samples per identity")
+    p.add_argument("--seed", type=_int_at_least(0), help="data set seed")
     p.add_argument("--previews", action="store_true", help="also write preview PNGs")
     p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
     p.set_defaults(func=_cmd_synth)
@@ -334,6 +334,10 @@ def build_parser():
     _add_model(p, "the data set's own model.npz")
     p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address: run the batch on that cluster")
+    p.add_argument("--landmark-source", choices=("image", "curvature", "both"),
+                   help="what places the template: the samples' image landmarks, landmarks found on the scan by "
+                        "its curvature, or both (image ones that disagree dropped); default [registration] "
+                        "landmark_source (image)")
     p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("train", help="train a fitter (landmark detector and cascade)",
@@ -349,9 +353,9 @@ def build_parser():
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("fit", help="fit images with a trained fitter",
-                       description="Writes per face: mesh (.ply), depth (.npy in mm; _depth.png 16-bit with its "
-                                   "scale JSON), the fitted landmarks (.pts), the landmarker's (_detected.pts), "
-                                   "_overlay.png and a .json with the pose, box and score; several faces get "
+                       description="Writes per face (--outputs): the mesh (.ply), the fitted landmarks (.pts), the "
+                                   "landmarker's (_detected.pts), _overlay.png and a .json with the pose, box and "
+                                   "score, and per photo _faces.png with every face numbered; several faces get "
                                    "STEM_face0..., in score order. Exit 1: a file failed; 3: no face found.")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files, or sample .npz files (their landmarks give the box)")
     p.add_argument("--fitter", metavar="PATH",
@@ -360,9 +364,17 @@ def build_parser():
     p.add_argument("--box", metavar="X0,Y0,X1,Y1", help="face box (default: every face the face detector finds)")
     p.add_argument("--face", type=_int_at_least(0), metavar="N", help="fit only the N-th face found (0: the best-scoring)")
     p.add_argument("--max-faces", type=_int_at_least(1), dest="max_faces", metavar="K",
-                   help="fit at most K faces, best first")
-    p.add_argument("--face-detector", dest="face_detector", choices=("dlib", "haar"),
-                   help="default dlib's HOG detector when installed (the photos extra), else OpenCV's Haar cascade")
+                   help="fit at most K faces, best first (default 100, said when reached)")
+    p.add_argument("--face-detector", dest="face_detector", choices=("dlib", "dlib-cnn", "haar"),
+                   help="default dlib's HOG detector when installed (the photos extra; its marginal detections "
+                        "checked by dlib's CNN), else OpenCV's Haar cascade; dlib-cnn: the CNN alone (slow)")
+    p.add_argument("--min-face", type=float, dest="min_face", metavar="PX",
+                   help="the smallest face width to look for, px (at least 8; default 30 px in photos up to "
+                        "640x480, up to 78 px in full-HD ones, so that a photo is searched within 2.2 million pixels)")
+    p.add_argument("--outputs", metavar="NAME,...",
+                   help="the files to write: overlay (STEM_overlay.png per face, STEM_faces.png), mesh (.ply), "
+                        "pts (.pts, _detected.pts), json, depth (_depth.png 16-bit near bright, _depth.json), "
+                        "npy (full-frame float depth in mm); default overlay,mesh,pts,json")
     p.add_argument("--landmarker", choices=("dlib", "ours"),
                    help="2D landmarks for photos: default dlib's 68-point predictor when installed, else the "
                         "fitter's own detector (always for sample .npz files)")
@@ -386,7 +398,7 @@ def build_parser():
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--sizes", default="100,200,400,800,1600,2400", metavar="N,N,...",
                    help="training identity counts (default 100,200,400,800,1600,2400)")
-    p.add_argument("--test-identities", type=int, default=100, metavar="N")
+    p.add_argument("--test-identities", type=_int_at_least(1), default=100, metavar="N")
     p.set_defaults(func=_cmd_learning_curve)
 
     p = sub.add_parser("evaluate", help="score one trained fitter on a data set with the protocol",
@@ -410,27 +422,98 @@ def build_parser():
 # What each command's --out is.
 OUTPUT_KINDS = {"synth": "dir", "model": "file", "register": "dir", "train": "file", "fit": "dir",
                 "crossval": "dir", "learning-curve": "dir", "evaluate": "dir"}
+# The commands that hold their output directory's lock (d3dmm.io.lock) while they run: their
+# --out ("out"), or the folder of train's fitter ("folder").
+LOCKED_OUTPUTS = {"synth": "out", "register": "out", "train": "folder", "crossval": "out", "learning-curve": "out",
+                  "evaluate": "out", "fit": "out"}
+# 143: ended by SIGTERM (128 + 15), handled like Ctrl-C; 141: stdout closed early (128 + SIGPIPE).
+EXIT_TERMINATED, EXIT_BROKEN_PIPE = 143, 141
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, so it unwinds as Ctrl-C does (partial files removed)."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def _output_lock(args):
+    """The lock on the command's output directory (a no-op for commands that take none)."""
+    from contextlib import nullcontext
+
+    kind = LOCKED_OUTPUTS.get(args.command)
+    if kind is None or not getattr(args, "out", None):
+        return nullcontext()
+    from d3dmm.io.lock import output_lock
+
+    folder = Path(args.out) if kind == "out" else Path(args.out).parent
+    return output_lock(folder, f"d3dmm {args.command}", recursive=kind == "out")
+
+
+def _shutdown_workers():
+    """End joblib's reusable worker pool inside the error boundary: left to the interpreter's
+    exit, a Ctrl-C while it ends is a traceback and exit 0."""
+    module = sys.modules.get("joblib.externals.loky.reusable_executor")
+    executor = getattr(module, "_executor", None)
+    if executor is not None:
+        executor.shutdown(wait=True)
+
+
+def _silence_stdout():
+    """Point stdout at /dev/null, so the interpreter's last flush does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # not a real file (a test's capture)
+        pass
 
 
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    import signal
+
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread: leave signals alone
+        previous = None
     try:
         if getattr(args, "out", None) and args.command in OUTPUT_KINDS:
             from d3dmm.io.fileio import check_writable
 
             check_writable(args.out, OUTPUT_KINDS[args.command])  # before any long work
-        return args.func(args)
+        with _output_lock(args):
+            code = args.func(args)
+        _shutdown_workers()
+        sys.stdout.flush()  # inside the boundary: a closed pipe is reported here, not at exit
+        return code
+    except BrokenPipeError:  # `d3dmm model | head -1`: the reader has what it wanted
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
     except (ValueError, OSError) as exc:
         if args.debug:
             raise
         # A file-system error names its file: "OUT: Is a directory", say, not a traceback.
-        message = exc if isinstance(exc, ValueError) else f"{exc.filename or ''}: {exc.strerror or exc}"
+        if isinstance(exc, ValueError):
+            message = exc
+        else:
+            message = f"{exc.filename}: {exc.strerror or exc}" if exc.filename else (exc.strerror or exc)
         print(f"d3dmm {args.command}: error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"d3dmm {args.command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"d3dmm {args.command}: error: out of memory (a count or size too large for this machine?)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"d3dmm {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -114,10 +114,19 @@ class MorphableModel:
         visible = scan_visible_face(mean, triangles, landmark_ids)
         face = narrowed_face(regions.get("face", np.ones(n, dtype=bool)), visible)
         if not face.any():
+            corners = mean[triangles]
+            area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+            flat = int(np.count_nonzero(area <= 1e-12 * max(float(np.ptp(mean)), 1.0) ** 2))
+            if flat * 2 > len(triangles):  # no normals: the mesh, not the region, is at fault
+                raise ValueError(f"model triangles: {flat} of {len(triangles)} have no area (repeated or collinear "
+                                 "vertices)")
             raise ValueError("model region 'face': no vertex of it faces a frontal camera within the landmarks' hull")
         regions["face"] = face
         if "facial_component" not in regions:
             regions["facial_component"] = default_facial_component(mean, landmark_ids)
+        for name, mask in regions.items():  # every region is scored: an empty one would be NaN everywhere
+            if not mask.any():
+                raise ValueError(f"model region {name!r}: no vertex")
         return regions
 
     def _check_albedo(self, n):

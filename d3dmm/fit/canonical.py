@@ -90,8 +90,8 @@ def check_image(image):
         raise ValueError(f"image: too small ({image.shape[1]}x{image.shape[0]} px)")
     if image.dtype == np.uint8:
         return image
-    if image.dtype.kind != "f":
-        raise ValueError(f"image: expected uint8 or float, got {image.dtype}")
+    if image.dtype.kind != "f" or image.itemsize < 4:  # OpenCV resamples no float16
+        raise ValueError(f"image: expected uint8, float32 or float64, got {image.dtype}")
     if not np.all(np.isfinite(image)):
         raise ValueError("image: non-finite values")
     if image.max() > 1.0 + 1e-6 or image.min() < -1e-6:

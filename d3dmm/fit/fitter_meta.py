@@ -38,6 +38,9 @@ __all__ = ["FITTER_FORMAT_VERSION", "BoxCorrection", "CascadeLayout", "CascadeSt
 FITTER_FORMAT_VERSION = 3
 # Version 2's meta has every field of version 3 but ``lambdas``; its optional fields default.
 READABLE_VERSIONS = (2, FITTER_FORMAT_VERSION)
+# The largest layout a fitter file may declare (each far beyond any trained one): stages per
+# part, a canonical frame's side (px), a feature's cell side (px) and cells per side.
+MAX_STAGES, MAX_FRAME_PX, MAX_CELL_PX, MAX_CELLS = 100, 1024, 64, 32
 
 
 @dataclass(frozen=True)
@@ -334,8 +337,10 @@ class DetectorLayout:
     @classmethod
     def from_json(cls, r, value, name):
         obj = r.object(value, name, ("stages", "size", "margin", "features"))
-        return cls(r.strings(obj["stages"], f"{name}.stages"), r.integer(obj["size"], f"{name}.size", minimum=1),
-                   r.integer(obj["margin"], f"{name}.margin"), r.features(obj["features"], f"{name}.features"))
+        size = r.integer(obj["size"], f"{name}.size", minimum=8, maximum=MAX_FRAME_PX)
+        return cls(r.strings(obj["stages"], f"{name}.stages", MAX_STAGES), size,
+                   r.integer(obj["margin"], f"{name}.margin", maximum=(size - 1) // 2 - 1),
+                   r.features(obj["features"], f"{name}.features"))
 
 
 @dataclass(frozen=True)
@@ -361,8 +366,9 @@ class CascadeLayout:
     @classmethod
     def from_json(cls, r, value, name):
         obj = r.object(value, name, ("stages", "n_shape", "size", "canonical_scale", "features"))
-        return cls(r.strings(obj["stages"], f"{name}.stages"), r.integer(obj["n_shape"], f"{name}.n_shape", minimum=1),
-                   r.integer(obj["size"], f"{name}.size", minimum=1),
+        return cls(r.strings(obj["stages"], f"{name}.stages", MAX_STAGES),
+                   r.integer(obj["n_shape"], f"{name}.n_shape", minimum=1),
+                   r.integer(obj["size"], f"{name}.size", minimum=8, maximum=MAX_FRAME_PX),
                    r.number(obj["canonical_scale"], f"{name}.canonical_scale", minimum=0.0, positive=True),
                    r.features(obj["features"], f"{name}.features"))
 
@@ -472,9 +478,11 @@ class _Reader:
                 self.fail(prefix + unknown[0], "unknown field")
         return value
 
-    def integer(self, value, name, minimum=0):
+    def integer(self, value, name, minimum=0, maximum=None):
         if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
             self.fail(name, f"expected an integer >= {minimum}, got {self._got(value)}")
+        if maximum is not None and value > maximum:
+            self.fail(name, f"expected an integer <= {maximum}, got {self._got(value)}")
         return value
 
     def number(self, value, name, minimum=None, positive=False, finite=True):
@@ -518,8 +526,11 @@ class _Reader:
             self.fail(name, f"expected a string, got {self._got(value)}")
         return value
 
-    def strings(self, value, name):
-        return tuple(self.string(v, f"{name}[{i}]") for i, v in enumerate(self.array(value, name)))
+    def strings(self, value, name, max_length=None):
+        items = self.array(value, name)
+        if max_length is not None and len(items) > max_length:
+            self.fail(name, f"expected at most {max_length} items, got {len(items)}")
+        return tuple(self.string(v, f"{name}[{i}]") for i, v in enumerate(items))
 
     def choice(self, value, name, choices):
         if not isinstance(value, str) or value not in choices:
@@ -528,6 +539,10 @@ class _Reader:
 
     def features(self, value, name):
         where = f"{self.where}: meta field {name!r}"
+        if isinstance(value, dict):  # int() would take 6.5, "6" or true; and a huge cell would fill memory
+            for key, most in (("cell_px", MAX_CELL_PX), ("n_cells", MAX_CELLS)):
+                if key in value:
+                    self.integer(value[key], f"{name}.{key}", minimum=1, maximum=most)
         try:
             return features_from_params(value, where)
         except (TypeError, ValueError, OverflowError) as exc:  # a parameter the kind does not take, or not a number

@@ -19,6 +19,12 @@ from d3dmm.core.landmarks import N_LANDMARKS, check_landmarks
 from d3dmm.core.pose import WeakPerspectivePose
 
 
+# What FitResult.save (and d3dmm fit --outputs) can write, by name, and what it writes unasked.
+OUTPUTS = ("overlay", "mesh", "pts", "json", "depth", "npy")
+DEFAULT_OUTPUTS = ("overlay", "mesh", "pts", "json")
+JAW_CONVENTIONS = ("vertices", "outline")
+
+
 @dataclass(eq=False)
 class FitResult:
     """One image's fit.
@@ -39,6 +45,11 @@ class FitResult:
         The same estimates' poses (``WeakPerspectivePose.full_vector``).
     method : str
         The fitting method's name.
+    jaw : {"vertices", "outline"}
+        Where :attr:`landmarks` puts the jaw points: on their model vertices, or on the fitted
+        face's visible outline at its pose, as people annotate them and as a contour-aware fit
+        matched them (:func:`d3dmm.core.contour.outline_vertices`; a fitter whose start is
+        ``landmark_contour_fit`` gives ``"outline"``).
     """
 
     alpha: np.ndarray
@@ -48,9 +59,12 @@ class FitResult:
     history_alpha: np.ndarray | None = None
     history_pose: np.ndarray | None = None
     method: str = ""
+    jaw: str = "vertices"
 
     def __post_init__(self):
         self._renderings = {}
+        if self.jaw not in JAW_CONVENTIONS:
+            raise ValueError(f"fit result jaw: expected one of {', '.join(JAW_CONVENTIONS)}, got {self.jaw!r}")
         alpha = np.zeros(self.model.n_components)
         given = np.asarray(self.alpha, dtype=float).reshape(-1)
         if given.size > alpha.size:
@@ -70,10 +84,17 @@ class FitResult:
     # -- derived ---------------------------------------------------------------
     @cached_property
     def landmarks(self):
-        """(68, 2) float, px: the model's landmarks projected (NaN where it defines none)."""
+        """(68, 2) float, px: the model's landmarks projected (NaN where it defines none), the jaw's
+        on the outline with ``jaw = "outline"``."""
         sub = self.model.landmark_submodel()
         out = np.full((N_LANDMARKS, 2), np.nan)
         out[sub.indices] = self.pose.project(sub.shape(self.alpha))
+        if self.jaw == "outline":
+            from d3dmm.core.contour import contour_candidates, outline_vertices
+
+            outline = outline_vertices(contour_candidates(self.model), self.model.instance(self.alpha), self.pose.rotation)
+            ids = list(outline)
+            out[ids] = self.vertices[[outline[i] for i in ids], :2]
         return out
 
     @cached_property
@@ -121,73 +142,66 @@ class FitResult:
 
         return to_trimesh(self.vertices, self.triangles)
 
-    def overlay(self, image, opacity=0.6, frontal=True):
-        """A picture to show: the photo with the fitted mesh shaded and blended over it and the
-        landmarks on top, and beside it the fitted shape rendered frontally.
+    def overlay(self, image, frontal=True, crop=False):
+        """A picture to show: the photo with the fitted mesh lit, shaded and outlined over the face
+        and the landmarks on top (:mod:`d3dmm.render.pictures`), and beside it the fitted shape
+        rendered frontally.
 
         Parameters
         ----------
         image : (H, W) or (H, W, 3), uint8 or float in [0, 1]
-        opacity : float in [0, 1]
-            Of the shaded mesh over the photo.
         frontal : bool
-            Add the frontal view (an ``H x H`` panel on the right).
+            Add the frontal view (a square panel of the picture's height on the right).
+        crop : bool
+            Show the face's neighbourhood only (:func:`d3dmm.render.pictures.face_region`), not
+            the whole photo.
 
         Returns
         -------
-        (H, W + H, 3) uint8 RGB, or (H, W, 3) without the frontal view
+        (h, w [+ h], 3) uint8 RGB
+            ``h, w = H, W`` without ``crop``.
         """
-        import cv2
+        from d3dmm.render import pictures
 
-        from d3dmm.render.renderer import MeshRenderer
-
-        image = np.asarray(image)
-        if image.dtype != np.uint8:
-            image = (np.clip(image, 0, 1) * 255).astype(np.uint8)
-        out = np.ascontiguousarray(np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image[..., :3].copy())
-        h, w = out.shape[:2]
-        shaded = self.rendering((h, w))
-        flat = out.reshape(-1, 3)
-        mesh = 255.0 * np.asarray(shaded.hit_colour) * np.array([1.0, 0.85, 0.75])  # a warm grey, 3DDFA-like
-        flat[shaded.pixels] = np.clip((1 - opacity) * flat[shaded.pixels] + opacity * mesh, 0, 255).astype(np.uint8)
-        radius = max(1, round(min(h, w) / 300))
-        for x, y in self.landmarks:
-            if np.isfinite(x):
-                cv2.circle(out, (int(round(x)), int(round(y))), radius, (0, 255, 0), -1)
-        if not frontal:
-            return out
-        shape = self.model.instance(self.alpha)
-        ppm = 0.8 * h / max(np.ptp(shape[:, 1]), np.ptp(shape[:, 0]), 1e-6)
-        centre = (shape.max(axis=0) + shape.min(axis=0)) / 2
-        front = shape - centre + [h / 2 / ppm, h / 2 / ppm, 1000.0]
-        view = MeshRenderer(front, self.triangles).render(h, h, ppm)
-        panel = np.full((h * h, 3), 255, np.uint8)
-        panel[view.pixels] = (255 * np.asarray(view.hit_colour)).astype(np.uint8)
-        return np.concatenate([out, panel.reshape(h, h, 3)], axis=1)
+        if crop:
+            return pictures.face_picture(image, self, frontal=frontal)[0]
+        picture = pictures.faces_picture(image, [self], max_side=None)
+        if frontal:
+            picture = np.concatenate([picture, pictures.frontal_view(self, picture.shape[0])], axis=1)
+        return picture
 
     # -- files -----------------------------------------------------------------
-    def save(self, stem, image=None, info=None):
+    def save(self, stem, image=None, info=None, outputs=DEFAULT_OUTPUTS):
         """Write the files of ``d3dmm fit`` beside ``stem`` (a path without suffix), atomically.
 
-        ``STEM.json`` (pose, yaw/pitch/roll, alpha, landmarks, history: what :meth:`load`
-        reads), ``STEM.ply`` (mesh, image pixels), ``STEM.npy`` (depth, mm, float32) and
-        ``STEM_depth.png`` (16-bit, with the ``STEM_depth.json`` that turns it into mm),
-        ``STEM.pts`` (the 68 reprojected landmarks, ``nan nan`` where the model defines
-        none) and ``STEM_overlay.png``; the depth
-        maps and the overlay only when the image is given.
+        By name in ``outputs`` (``OUTPUTS``; default ``DEFAULT_OUTPUTS``: overlay, mesh, pts, json):
+        ``overlay``: ``STEM_overlay.png``, the face's neighbourhood with the shaded mesh and the
+        frontal view; ``mesh``: ``STEM.ply`` (image pixels); ``pts``: ``STEM.pts`` (the 68
+        reprojected landmarks, ``nan nan`` where the model defines none); ``json``: ``STEM.json``
+        (pose, yaw/pitch/roll, alpha, landmarks, history: what :meth:`load` reads); ``depth``:
+        ``STEM_depth.png``, 16-bit, near bright, the face's neighbourhood, with ``STEM_depth.json``
+        (its mm and where it lies in the image); ``npy``: ``STEM.npy``, the full-frame depth in mm,
+        float32, NaN off the face. The pictures and depth maps only when the image is given.
+        Every coordinate is in the image's pixels.
 
         Parameters
         ----------
         stem : str or Path
         image : (H, W) or (H, W, 3) array, optional
-            The fitted image: the depth maps take its size; without it they are not written.
+            The fitted image.
         info : dict, optional
             More JSON-serialisable fields for ``STEM.json`` (the image path, say).
+        outputs : collection of str
 
         Returns
         -------
         list of Path
             The files written.
+
+        Raises
+        ------
+        ValueError
+            For a name not in ``OUTPUTS``.
         """
         import cv2
 
@@ -195,6 +209,7 @@ class FitResult:
         from d3dmm.io.mesh_io import export_mesh
         from d3dmm.io.pts import write_pts
 
+        outputs = check_outputs(outputs)
         stem = Path(stem)
         stem.parent.mkdir(parents=True, exist_ok=True)
         written = []
@@ -204,27 +219,35 @@ class FitResult:
             written.append(path)
             return path
 
-        export_mesh(named(".ply"), self.vertices, self.triangles)
+        if "mesh" in outputs:
+            export_mesh(named(".ply"), self.vertices, self.triangles)
         if image is not None:
-            depth = self.depth_image(np.shape(image)[:2])
-            with atomic_path(named(".npy")) as tmp:
-                np.save(tmp, depth.astype(np.float32), allow_pickle=False)
-            write_depth_png(named("_depth.png"), depth)
-            written.append(stem.with_name(stem.name + "_depth.json"))
-            with atomic_path(named("_overlay.png")) as tmp:
-                cv2.imwrite(str(tmp), cv2.cvtColor(self.overlay(image), cv2.COLOR_RGB2BGR))
+            if "npy" in outputs:
+                with atomic_path(named(".npy")) as tmp:
+                    np.save(tmp, self.depth_image(np.shape(image)[:2]).astype(np.float32), allow_pickle=False)
+            if "depth" in outputs:
+                from d3dmm.render.pictures import face_region, render_in
+
+                region = face_region(self, np.shape(image))
+                view = render_in(self, region)
+                write_depth_png(named("_depth.png"), view.depth, origin=region[:2])
+                written.append(stem.with_name(stem.name + "_depth.json"))
+            if "overlay" in outputs:
+                write_png(named("_overlay.png"), self.overlay(image, crop=True))
         lm = self.landmarks
-        write_pts(named(".pts"), lm, allow_nan=True)  # 68 points: NaN where the model defines none
-        yaw, pitch, roll = self.yaw_pitch_roll
-        record = dict(info or {})
-        record.update({
-            "method": self.method, "yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll,
-            "alpha_mm": self.alpha.tolist(), "pose": self.pose.full_vector.tolist(),
-            "landmarks": _nullable(lm), "initial_landmarks": _nullable(self.initial_landmarks),
-            "history_alpha_mm": None if self.history_alpha is None else self.history_alpha.tolist(),
-            "history_pose": None if self.history_pose is None else self.history_pose.tolist(),
-        })
-        write_json(named(".json"), record)
+        if "pts" in outputs:
+            write_pts(named(".pts"), lm, allow_nan=True)  # 68 points: NaN where the model defines none
+        if "json" in outputs:
+            yaw, pitch, roll = self.yaw_pitch_roll
+            record = dict(info or {})
+            record.update({
+                "method": self.method, "jaw": self.jaw, "yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll,
+                "alpha_mm": self.alpha.tolist(), "pose": self.pose.full_vector.tolist(),
+                "landmarks": _nullable(lm), "initial_landmarks": _nullable(self.initial_landmarks),
+                "history_alpha_mm": None if self.history_alpha is None else self.history_alpha.tolist(),
+                "history_pose": None if self.history_pose is None else self.history_pose.tolist(),
+            })
+            write_json(named(".json"), record)
         return written
 
     @classmethod
@@ -251,6 +274,7 @@ class FitResult:
                 history_alpha=None if history_alpha is None else np.asarray(history_alpha, dtype=float),
                 history_pose=None if history_pose is None else np.asarray(history_pose, dtype=float),
                 method=str(record.get("method", "")),
+                jaw=str(record.get("jaw", "vertices")),
             )
         except KeyError as exc:
             raise ValueError(f"{path}: missing field {exc.args[0]!r}") from None
@@ -264,11 +288,18 @@ def _nullable(points):
     return [[None if not np.isfinite(v) else float(v) for v in p] for p in np.asarray(points, dtype=float)]
 
 
-def write_depth_png(path, depth):
-    """A 16-bit PNG of a depth map and, beside it, the JSON that turns its values back into mm."""
-    import cv2
+def write_depth_png(path, depth, origin=(0, 0)):
+    """A 16-bit PNG of a depth map, near bright (a viewer shows the face's relief), and beside it
+    the JSON that turns its values back into mm and places it in the image.
 
-    from d3dmm.io.fileio import atomic_path, write_json
+    Parameters
+    ----------
+    path : str or Path
+    depth : (h, w) float, mm, NaN where no surface
+    origin : (x0, y0) int
+        The image pixel of the map's top-left pixel.
+    """
+    from d3dmm.io.fileio import write_json
 
     path = Path(path)
     valid = np.isfinite(depth)
@@ -276,8 +307,45 @@ def write_depth_png(path, depth):
     hi = float(np.max(depth[valid])) if valid.any() else 1.0
     scale = max(hi - lo, 1e-6) / 65534.0
     png = np.zeros(depth.shape, np.uint16)
-    png[valid] = np.rint((depth[valid] - lo) / scale).astype(np.uint16) + 1  # 0 marks no surface
-    with atomic_path(path) as tmp:
-        cv2.imwrite(str(tmp), png)
-    write_json(path.with_suffix(".json"), {"depth_mm": "offset_mm + scale_mm * (value - 1)", "offset_mm": lo,
-                                           "scale_mm": scale, "invalid_value": 0})
+    png[valid] = np.rint((hi - depth[valid]) / scale).astype(np.uint16) + 1  # 0 marks no surface
+    write_png(path, png)
+    write_json(path.with_suffix(".json"), {"depth_mm": "far_mm - scale_mm * (value - 1)", "far_mm": hi,
+                                           "scale_mm": scale, "invalid_value": 0, "near": "bright",
+                                           "x0": int(origin[0]), "y0": int(origin[1])})
+
+
+def _png_options():
+    import cv2
+
+    options = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV 4.10 and later
+        options += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    return options
+
+
+def write_png(path, picture):
+    """An RGB uint8 or a 16-bit grey picture as a PNG, atomically (compressed lightly: zlib level 1
+    with run-length matching only and every row "up"-filtered, a 1280 x 720 photo's picture in
+    about 40 ms on a loaded core and 1.4 MB, against 63 ms for libpng's adaptive filters and 150 ms
+    for zlib level 1 with its default matching at 1600 px)."""
+    import cv2
+
+    from d3dmm.io.fileio import atomic_path
+
+    picture = np.asarray(picture)
+    if picture.ndim == 3:
+        picture = cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)
+    with atomic_path(Path(path)) as tmp:
+        if not cv2.imwrite(str(tmp), picture, _png_options()):
+            raise OSError(f"{path}: could not be written as a PNG")
+
+
+def check_outputs(outputs):
+    """``outputs`` as a frozenset of names, refusing one not in ``OUTPUTS``."""
+    if isinstance(outputs, str):
+        outputs = [outputs]
+    names = [str(v) for v in outputs]
+    unknown = [v for v in names if v not in OUTPUTS]
+    if unknown:
+        raise ValueError(f"--outputs: unknown {', '.join(map(repr, unknown))} (known: {', '.join(OUTPUTS)})")
+    return frozenset(names)

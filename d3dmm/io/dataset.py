@@ -17,20 +17,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path, PurePosixPath
 
-from d3dmm.io.fileio import write_json
+from d3dmm.io.fileio import PARTIAL_MARK, read_json, write_json
 
 
 def read_manifest(data_dir):
     """The data set's manifest; a missing or malformed one is a ``ValueError`` naming it."""
     path = Path(data_dir) / "manifest.json"
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file (is {data_dir} a d3dmm data set?)") from None
-    except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
-        raise ValueError(f"{path}: not a readable manifest ({exc})") from exc
+    if not path.exists():
+        raise ValueError(f"{path}: no such file (is {data_dir} a d3dmm data set?)")
+    manifest = read_json(path, "manifest")
     if not isinstance(manifest, dict) or not isinstance(manifest.get("samples"), list):
         raise ValueError(f"{path}: expected an object with a 'samples' list")
     names = {}
@@ -95,6 +93,20 @@ class Dataset:
         model = self.manifest.get("model")
         return self.path / (model.get("file", "model.npz") if isinstance(model, dict) else "model.npz")
 
+    def model_fingerprint(self):
+        """The fingerprint (:func:`d3dmm.io.model_io.model_fingerprint`) of the model the data
+        set was made with: its manifest's record, else its model file's; None with neither."""
+        model = self.manifest.get("model")
+        recorded = model.get("fingerprint") if isinstance(model, dict) else None
+        if isinstance(recorded, str):
+            return recorded
+        if not self.model_path.is_file():
+            return None
+        from d3dmm.io.model_io import model_fingerprint
+        from d3dmm.io.models import load_model
+
+        return model_fingerprint(load_model(self.model_path))
+
     def sample_path(self, entry):
         return self.path / entry["file"]
 
@@ -144,10 +156,7 @@ class Dataset:
 
 def read_settings(path):
     """A ``settings.json`` as a dict; unreadable, not JSON or not an object is a ``ValueError`` naming it."""
-    try:
-        settings = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:  # a JSON or UTF-8 decoding error is a ValueError
-        raise ValueError(f"{path}: not a readable settings file ({exc})") from None
+    settings = read_json(path, "settings file")
     if not isinstance(settings, dict):
         raise ValueError(f"{path}: not a readable settings file (expected a JSON object)")
     return settings
@@ -169,10 +178,21 @@ def guard_settings(path, settings, what, compare=None):
     """
     path = Path(path)
     expected = json.loads(json.dumps(settings))
-    if path.is_file():
-        old = read_settings(path)
-        keys = expected.keys() if compare is None else compare
-        if any(old.get(k) != expected.get(k) for k in keys):
-            raise ValueError(f"{path}: {what}; use a new --out directory")
-    else:
-        write_json(path, expected)
+    if not path.exists():
+        # Made by a hard link, which fails when the file exists: of two runs starting at once,
+        # one records its settings and the other compares with them (never both recording).
+        tmp = path.with_name(f".{path.name}{PARTIAL_MARK}{os.getpid()}")
+        write_json(tmp, expected)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            pass
+        except OSError:  # a file system without hard links: the rename, racy as it is
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                os.unlink(tmp)
+    old = read_settings(path)
+    keys = expected.keys() if compare is None else compare
+    if any(old.get(k) != expected.get(k) for k in keys):
+        raise ValueError(f"{path}: {what}; use a new --out directory")

@@ -1,14 +1,19 @@
 """Safe, atomic file access shared by every format.
 
 Arrays are read with ``allow_pickle=False`` and checked field by field, so a bad
-file fails with a ``ValueError`` that names the file and the field.
+file fails with a ``ValueError`` that names the file and the field. Every JSON or TOML
+document is read through :func:`read_json` / :func:`parse_json` (and ``d3dmm.config.read_toml``):
+regular files only, a size cap, a depth limit, no key twice.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import stat
 import tempfile
+import tokenize
 import zipfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,17 +35,171 @@ def atomic_path(path, suffix=None):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or path.suffix)
+    # PARTIAL_MARK lets a later run holding the directory's lock remove what a kill -9 left.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{PARTIAL_MARK}", suffix=suffix or path.suffix)
     os.close(fd)
     try:
         yield Path(tmp)
         # mkstemp makes the file 0600; a written output gets the user's umask like any other file.
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    except OSError as exc:
+        _unlink_quietly(tmp)
+        if exc.filename is None:  # a write's error ("No space left on device") names no file: name the output
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
         raise
+    except BaseException:
+        _unlink_quietly(tmp)
+        raise
+
+
+# In the name of every temporary file atomic_path makes: ".NAME.partial-XXXXXXXX.SUFFIX".
+PARTIAL_MARK = ".partial-"
+
+
+def _unlink_quietly(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def remove_partial_files(folder, recursive=True, lock_name=None):
+    """Remove the temporary files :func:`atomic_path` left in ``folder`` (a killed run's).
+
+    Call it only while holding the folder's lock (:mod:`d3dmm.io.lock`): another run's
+    files in progress look the same. A sub-folder holding a file ``lock_name`` is another
+    run's (``d3dmm synth --out OUT/data`` beside ``crossval --out OUT``) and is left alone.
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    removed = []
+    folders = [Path(folder)]
+    while folders:
+        try:
+            entries = list(os.scandir(folders.pop()))
+        except (FileNotFoundError, NotADirectoryError, PermissionError):
+            continue
+        for entry in entries:
+            if entry.is_dir(follow_symlinks=False):
+                if recursive and not (lock_name and os.path.lexists(os.path.join(entry.path, lock_name))):
+                    folders.append(Path(entry.path))
+            elif entry.name.startswith(".") and PARTIAL_MARK in entry.name and entry.is_file(follow_symlinks=False):
+                _unlink_quietly(entry.path)
+                removed.append(Path(entry.path))
+    return removed
+
+
+# -- bounded reading: every document d3dmm reads whole goes through these -----------------
+# The most bytes read of a JSON document (manifest, settings, fold file, region file) and of
+# a TOML file (config, landmark mapping), and the deepest nesting either may have.
+MAX_JSON_BYTES = 256 * 2**20
+MAX_TOML_BYTES = 16 * 2**20
+MAX_DEPTH = 64
+
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def check_regular_file(path, expected="a regular file"):
+    """Refuse a path that is missing or not a regular file (after symbolic links), naming what it is.
+
+    A FIFO would block a reader and a device never end, so neither is opened.
+
+    Raises
+    ------
+    ValueError
+        ``"{path}: no such file"`` or ``"{path}: is a FIFO (named pipe), expected {expected}"``.
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        what = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+        raise ValueError(f"{path}: is {what}, expected {expected}")
+
+
+def read_bytes(path, max_bytes, what="file"):
+    """The bytes of a regular file of at most ``max_bytes``, or a ``ValueError`` naming it."""
+    check_regular_file(path)
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(max_bytes + 1)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if len(data) > max_bytes:
+        raise ValueError(f"{path}: larger than {max_bytes} bytes, the most d3dmm reads of a {what}")
+    return data
+
+
+def read_text(path, max_bytes, what="file"):
+    """:func:`read_bytes` decoded as UTF-8."""
+    try:
+        return read_bytes(path, max_bytes, what).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a readable {what} (not UTF-8: {exc})") from None
+
+
+def check_depth(value, where, what="document", limit=MAX_DEPTH):
+    """Refuse lists and objects nested deeper than ``limit`` (iteratively: no recursion)."""
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else ()
+        for child in children:
+            if isinstance(child, (dict, list)):
+                if depth + 1 > limit:
+                    raise ValueError(f"{where}: not a readable {what} (nested deeper than {limit} levels)")
+                stack.append((child, depth + 1))
+    return value
+
+
+def _unique_keys(where, what):
+    def hook(pairs):
+        out = {}
+        for key, value in pairs:
+            if key in out:
+                raise ValueError(f"{where}: not a readable {what} (the key {key!r} appears twice in one object)")
+            out[key] = value
+        return out
+
+    return hook
+
+
+def parse_json(text, where, what="JSON document"):
+    """Decode JSON ``text``: a syntax error, a key twice in one object or nesting deeper
+    than ``MAX_DEPTH`` is a ``ValueError`` naming ``where``."""
+    try:
+        value = json.loads(text, object_pairs_hook=_unique_keys(where, what))
+    except RecursionError:
+        raise ValueError(f"{where}: not a readable {what} (nested deeper than {MAX_DEPTH} levels)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}: not a readable {what} ({exc})") from None
+    return check_depth(value, where, what)
+
+
+def read_json(path, what="JSON document", max_bytes=MAX_JSON_BYTES):
+    """A JSON file read whole: a regular file of at most ``max_bytes``, UTF-8, checked by
+    :func:`parse_json`; every fault a one-line ``ValueError`` naming the file."""
+    return parse_json(read_text(path, max_bytes, what), path, what)
+
+
+def finite_json(obj):
+    """``obj`` with every NaN or infinite float replaced by None: JSON has neither, and a
+    value that could not be computed is written as ``null``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
 
 
 def check_writable(path, kind, option="--out"):
@@ -56,6 +215,8 @@ def check_writable(path, kind, option="--out"):
         Named in the message.
     """
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise ValueError(f"{option} {path}: a symbolic link to {os.readlink(path)}, which does not exist")
     if kind == "file":
         if path.is_dir():
             raise ValueError(f"{option} {path}: is a directory, expected a file")
@@ -95,9 +256,11 @@ def save_npz(path, arrays, compress=False):
 
 
 def write_json(path, obj):
-    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    """Write ``obj`` as indented JSON to ``path`` atomically, NaN and infinity as ``null``
+    (:func:`finite_json`: the file stays JSON that any reader takes)."""
+    text = json.dumps(finite_json(obj), indent=2, sort_keys=True, allow_nan=False)
     with atomic_path(path, suffix=".json") as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+        tmp.write_text(text + "\n")
 
 
 def write_text(path, text):
@@ -148,16 +311,19 @@ class NpzReader:
 
     def __init__(self, path, fields=None):
         self.path = Path(path)
-        if not self.path.is_file():
-            raise ValueError(f"{self.path}: no such file")
+        check_regular_file(self.path, "a .npz file")
         # np.load takes anything that is not a zip for a pickle, and says so: say what it is.
         if not zipfile.is_zipfile(self.path):
             raise ValueError(f"{self.path}: not a readable .npz file (not a zip archive)")
         try:
             with np.load(self.path, allow_pickle=False) as data:
                 names = data.files if fields is None else [f for f in data.files if f in set(fields)]
+                _check_declared_sizes(self.path, data.zip, names)
                 self.arrays = {name: data[name] for name in names}
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+        # numpy parses an array's header with ast: a corrupt one is a SyntaxError or TokenError.
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, SyntaxError, tokenize.TokenError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith(f"{self.path}: "):
+                raise  # ours, naming the field
             raise ValueError(f"{self.path}: not a readable .npz file ({exc})") from exc
 
     def __contains__(self, name):
@@ -206,10 +372,26 @@ class NpzReader:
         value = self.get(name, kind="U", shape=(), optional=optional)
         if value is None:
             return None
+        return parse_json(str(value), f"{self.path}: field {name!r}", "JSON string")
+
+
+def _check_declared_sizes(path, archive, names):
+    """Refuse a field whose ``.npy`` header declares more bytes than its member holds: numpy
+    allocates the declared shape before reading a zip member (``(10**10,)`` would fill memory)."""
+    for name in names:
         try:
-            return json.loads(str(value))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{self.path}: field {name!r} is not valid JSON ({exc})") from exc
+            info = archive.getinfo(name + ".npy")
+        except KeyError:
+            continue
+        with archive.open(info) as fh:
+            version = np.lib.format.read_magic(fh)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read(fh)
+            declared = math.prod(shape) * dtype.itemsize
+            held = info.file_size - fh.tell()
+        if declared > held:
+            raise ValueError(f"{path}: field {name!r} declares shape {shape} of {dtype} ({declared} bytes), the file "
+                             f"holds {max(held, 0)}")
 
 
 def output_stems(paths):

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from d3dmm.io.fileio import check_regular_file
+
 # 100 megapixels (a 12000 x 8000 photo): about 300 MB decoded as RGB.
 MAX_PIXELS = 100_000_000
 
@@ -33,6 +35,8 @@ def check_image_file(path, max_pixels=MAX_PIXELS):
     from PIL import Image
 
     path = Path(path)
+    if path.exists():  # a FIFO would block Pillow's open, a device never end
+        check_regular_file(path, "an image file")
     previous = Image.MAX_IMAGE_PIXELS
     Image.MAX_IMAGE_PIXELS = None
     try:

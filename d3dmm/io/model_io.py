@@ -17,12 +17,11 @@ The BFM files carry no landmarks: give a mapping file in eos's TOML format
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 
 from d3dmm.config import read_toml
-from d3dmm.io.fileio import NpzReader, save_npz
+from d3dmm.io.fileio import NpzReader, read_json, save_npz
 from d3dmm.core.landmarks import N_LANDMARKS
 from d3dmm.core.model import MorphableModel
 
@@ -119,13 +118,25 @@ def read_landmark_mapping(path, n_vertices):
     if not isinstance(table, dict):
         raise ValueError(f"{path}: missing table [landmark_mappings]")
     ids = np.full(N_LANDMARKS, -1, dtype=np.int64)
-    for key, value in table.items():
+    keys = {}
+    for key in table:
         try:
             index = int(key)
         except ValueError:
             raise ValueError(f"{path}: landmark_mappings key {key!r} is not an iBUG index 1..68") from None
+        # int() takes "037", "+37", " 37" and "3_7" too: two spellings of one landmark would
+        # silently keep the last.
+        if index in keys:
+            raise ValueError(f"{path}: landmark_mappings keys {keys[index]!r} and {key!r} both name iBUG landmark "
+                             f"{index}")
+        keys[index] = key
+    for index, key in keys.items():
+        if key != str(index):
+            raise ValueError(f"{path}: landmark_mappings key {key!r} is not written as an iBUG index 1..68 "
+                             f"(expected {str(index)!r})")
         if not 1 <= index <= N_LANDMARKS:
             raise ValueError(f"{path}: landmark_mappings key {key!r} is outside the iBUG range 1..68")
+        value = table[key]
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"{path}: landmark_mappings.{key} is {value!r}, expected an integer vertex id")
         if not 0 <= value < n_vertices:
@@ -143,10 +154,7 @@ def read_region_file(path, n_vertices):
     -------
     dict of str to (n,) bool
     """
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable JSON region file ({exc})") from exc
+    data = read_json(path, "JSON region file")
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object of region name to vertex ids")
     regions = {}

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from d3dmm.config import ModelConfig
 from d3dmm.io.builtin import builtin_model
+from d3dmm.io.fileio import check_regular_file
 from d3dmm.io.model_io import load_bfm2009, load_bfm2017, load_model_npz, read_landmark_mapping, read_region_file
 
 _PROCESS_MODELS = {}
@@ -45,6 +46,7 @@ def load_model(path=None, landmarks=None, regions=None):
         model = builtin_model()
         return _with_overrides(model, "builtin", landmarks, regions)
     path = Path(path)
+    check_regular_file(path, "a model file")  # a FIFO would block the .mat and .h5 readers
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return _with_overrides(load_model_npz(path), path, landmarks, regions)
