@@ -36,21 +36,46 @@ def outcome(load, path):
 
 # -- mutations -----------------------------------------------------------------------
 @st.composite
-def byte_mutations(draw, data):
-    """``data`` with a few bytes flipped, inserted or deleted, or cut short."""
-    out = bytearray(data)
+def byte_edits(draw, size):
+    """A few edits of a file of ``size`` bytes: bytes flipped, inserted or deleted, or the file
+    cut short. Drawn as edits, not as the edited bytes: hypothesis keeps what it draws, and a
+    fitter file's copies would add up to gigabytes over a long run."""
+    edits, n = [], size
     for _ in range(draw(st.integers(1, 4))):
         kind = draw(st.sampled_from(["flip", "insert", "delete", "truncate"]))
-        at = draw(st.integers(0, max(len(out) - 1, 0)))
-        if kind == "flip" and out:
-            out[at] ^= draw(st.integers(1, 255))
+        at = draw(st.integers(0, max(n - 1, 0)))
+        if kind == "flip":
+            arg = draw(st.integers(1, 255))
         elif kind == "insert":
-            out[at:at] = draw(st.binary(min_size=1, max_size=16))
+            arg = draw(st.binary(min_size=1, max_size=16))
+            n += len(arg)
         elif kind == "delete":
-            del out[at : at + draw(st.integers(1, 16))]
+            arg = draw(st.integers(1, 16))
+            n -= max(0, min(at + arg, n) - at)
         else:
+            arg, n = None, at
+        edits.append((kind, at, arg))
+    return edits
+
+
+def apply_byte_edits(data, edits):
+    """``data`` with :func:`byte_edits`' edits applied."""
+    out = bytearray(data)
+    for kind, at, arg in edits:
+        if kind == "flip" and out:
+            out[min(at, len(out) - 1)] ^= arg
+        elif kind == "insert":
+            out[at:at] = arg
+        elif kind == "delete":
+            del out[at : at + arg]
+        elif kind == "truncate":
             del out[at:]
     return bytes(out)
+
+
+def byte_mutations(data):
+    """``data`` with a few bytes flipped, inserted or deleted, or cut short."""
+    return byte_edits(len(data)).map(lambda edits: apply_byte_edits(data, edits))
 
 
 def file_bytes(valid):
@@ -193,7 +218,10 @@ def _npz_case(files, name, load):
     def case(data):
         with tempfile.TemporaryDirectory() as folder:
             if data.draw(st.booleans()):
-                path = _write(folder, name, data.draw(file_bytes(valid.read_bytes())))
+                raw = valid.read_bytes()
+                blob = (data.draw(st.binary(max_size=2000)) if data.draw(st.booleans())
+                        else apply_byte_edits(raw, data.draw(byte_edits(len(raw)))))
+                path = _write(folder, name, blob)
             else:
                 path = _write_npz(folder, name, data.draw(npz_mutations(arrays)))
             outcome(load, path)
