@@ -61,7 +61,6 @@ def test_an_outline_term_ignores_the_depth_and_the_along_outline_offset(default_
     rng = np.random.default_rng(0)
     truth = m.instance(rng.normal(0, 1, 20) * m.std[:20])
     ids = np.arange(0, m.n_vertices, 7)
-    outline = ids[:40]
     normal = np.array([0.6, 0.8, 0.0])
     along = np.array([-0.8, 0.6, 0.0])
     targets = truth[ids].copy()

@@ -203,8 +203,6 @@ class FitResult:
         ValueError
             For a name not in ``OUTPUTS``.
         """
-        import cv2
-
         from d3dmm.io.fileio import atomic_path, write_json
         from d3dmm.io.mesh_io import export_mesh
         from d3dmm.io.pts import write_pts
