@@ -216,7 +216,7 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config):
     lm_target_full[terms.ids] = terms.targets
     lm_scale = np.zeros(model.n_vertices)
     lm_scale[terms.ids] = VERTEX_SPREAD_MM / terms.spread
-    first = max(c.landmark_weight[0], 1e-12)
+    peak = max(c.landmark_weight)  # the fits' landmark factor: the schedule over its largest value
     for level, (alpha, beta) in enumerate(zip(c.stiffness, c.landmark_weight)):
         for it in range(c.iterations_per_level):
             normals = vertex_normals(vertices, model.triangles)
@@ -227,7 +227,7 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config):
             w2 = accepted.astype(float)
             if c.prior:
                 # The fits' landmark weight follows NICP's schedule: to zero once the scan holds the template.
-                factor = beta / first if c.anneal_fit_landmarks else 1.0
+                factor = (beta / peak if peak > 0 else 0.0) if c.anneal_fit_landmarks else 1.0
                 fit = scan_fit(raw, accepted, scan_normals, fit, c.prior_fit_iterations, factor)
                 filled = fit.vertices(model)
                 if c.fill_along_normal:
