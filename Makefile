@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: demo test bench setup clean
+.PHONY: demo test test-all bench setup clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,10 @@ demo: $(STAMP)
 
 test: $(TEST_STAMP)
 	$(PY) -m pytest
+
+# Every case, the slow ones too (`make test` leaves out those marked slow).
+test-all: $(TEST_STAMP)
+	$(PY) -m pytest -m ""
 
 # The benchmarks' quick modes; the evaluation extra brings eos-py, timed beside our fitter.
 bench: $(BENCH_STAMP)
