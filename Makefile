@@ -42,12 +42,13 @@ demo: $(STAMP)
 	$(D3DMM) synth --config configs/quick.toml --out demo_out/test --identities 3 --samples-per-identity 1 --seed 1
 	$(D3DMM) fit demo_out/test/samples/*.npz --fitter demo_out/fitter.npz --out demo_out/fits
 
+# Two workers: the machine's two cores (the cases are independent, each with its own cache).
 test: $(TEST_STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2
 
 # Every case, the slow ones too (`make test` leaves out those marked slow).
 test-all: $(TEST_STAMP)
-	$(PY) -m pytest -m ""
+	$(PY) -m pytest -n 2 -m ""
 
 # The benchmarks' quick modes; the evaluation extra brings eos-py, timed beside our fitter.
 bench: $(BENCH_STAMP)

@@ -43,6 +43,7 @@ def test_folds_are_identity_disjoint_and_deterministic():
         identity_folds(ids[:15], 10, seed=0)
 
 
+@pytest.mark.slow  # end to end; `make test-all`
 def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text(CONFIG)
@@ -103,6 +104,7 @@ def test_crossval_tests_every_sample_once_and_resumes(tmp_path):
     assert (tmp_path / "eval" / "report.md").read_text().startswith("# Evaluation of one fitter: 18 samples")
 
 
+@pytest.mark.slow  # end to end; `make test-all`
 def test_learning_curve_trains_on_the_first_n_identities_and_resumes(tmp_path):
     from d3dmm.training.learning_curve import check_sizes, learning_curve
 

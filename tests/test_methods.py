@@ -34,6 +34,7 @@ class ToyMethod(FittingMethod):
         return self.result(*mean_shape_fit(self.model, start.landmarks), start)
 
 
+@pytest.mark.slow  # end to end; `make test-all`
 def test_a_method_added_through_the_registry_is_scored_reported_and_plotted(tmp_path, monkeypatch):
     from PIL import Image
 

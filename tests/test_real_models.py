@@ -38,6 +38,7 @@ def test_the_model_has_50_landmarks_and_no_albedo(real_model_path):
     assert len(m.defined_landmarks) == 50 and m.albedo_mean is None
 
 
+@pytest.mark.slow  # end to end; `make test-all`
 def test_whole_pipeline_on_a_50_landmark_model_without_albedo(real_model_path, tmp_path, capsys):
     config = tmp_path / "c.toml"
     config.write_text(CONFIG.replace("[model]\n", f'[model]\npath = "{real_model_path}"\n'))
@@ -101,6 +102,7 @@ def test_the_face_region_is_what_a_frontal_scan_sees(small_model):
     assert _real_like(small_model).regions["face"].mean() > 0.9
 
 
+@pytest.mark.slow  # end to end; `make test-all`
 def test_register_and_train_take_a_bfm_file_with_a_mapping(small_model, tmp_path, capsys):
     h5py = pytest.importorskip("h5py")
     real = _real_like(small_model)

@@ -43,6 +43,7 @@ def test_targets_of_another_data_set_are_refused(registered, capsys):
     assert not (root / "f.npz").exists()
 
 
+@pytest.mark.slow  # end to end; `make test-all`
 def test_a_moved_data_set_keeps_its_targets(registered, tmp_path, capsys):
     root, config = registered
     shutil.copytree(root / "a", tmp_path / "a")
