@@ -3,7 +3,7 @@ per-stage held-out error, and landmark error before and after the cascade.
 
 Prints one JSON object as its last line: ``fit_ms_median`` (5 stages, 68 landmarks,
 from initial landmarks on a fresh image: normalisation, gradients and HOG included),
-``eos_fit_ms_median``, ``train_s`` (cascade: features and lambda selection),
+``start_ms_median`` (the landmark-based start alone), ``eos_fit_ms_median``, ``train_s`` (cascade: features and lambda selection),
 ``train_samples``, ``train_peak_mb``, ``stage_val_error``, ``landmark_px_initial``,
 ``landmark_px_final`` and more.
 """
@@ -90,7 +90,7 @@ def main():
         fitter.cascade.stages = stages[:5]
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
         set_raycast_threads(1)
-        times, eos_times = [], []
+        times, eos_times, start_times = [], [], []
         eos = None
         try:
             from d3dmm.training.eos_baseline import EosFitter
@@ -107,11 +107,15 @@ def main():
                     t = time.perf_counter()
                     fitter.fit(s.image, landmarks=lm)
                     times.append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    fitter.initial_estimate(lm)  # the landmark-based start alone
+                    start_times.append(time.perf_counter() - t)
                     if eos is not None:
                         t = time.perf_counter()
                         eos.fit(lm, s.image.shape[:2])
                         eos_times.append(time.perf_counter() - t)
         out["fit_ms_median"] = 1000 * float(np.median(times))
+        out["start_ms_median"] = 1000 * float(np.median(start_times))
         out["eos_fit_ms_median"] = 1000 * float(np.median(eos_times)) if eos_times else None
         out["fit_stages_timed"] = 5
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))

@@ -388,17 +388,17 @@ def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch
 
 def test_cascade_starts_from_the_landmark_fit_it_was_trained_with(trained, tmp_path):
     from d3dmm.core.contour import contour_candidates
-    from d3dmm.fit.landmark_fit import cascade_start, landmark_linear_fit, mean_shape_fit
+    from d3dmm.fit.landmark_fit import POSE_ITERATIONS, START_ITERATIONS, cascade_start, landmark_linear_fit, mean_shape_fit
 
     fitter, _, test = trained
     assert fitter.start == CascadeStart("landmark_contour_fit", 6.0)
     s = load_sample(test / "samples" / "000000.npz")
     r = fitter.fit(s.image, landmarks=s.landmarks)
     k = fitter.cascade.n_shape
-    _, pose0 = mean_shape_fit(fitter.model, s.landmarks)
+    _, pose0 = mean_shape_fit(fitter.model, s.landmarks, POSE_ITERATIONS)
     lam = (6.0 * np.exp(pose0.log_scale)) ** 2
-    alpha, pose = landmark_linear_fit(fitter.model, s.landmarks, lam=lam, n_components=k,
-                                      contour=contour_candidates(fitter.model))
+    alpha, pose = landmark_linear_fit(fitter.model, s.landmarks, lam=lam, n_components=k, pose=pose0,
+                                      contour=contour_candidates(fitter.model), iterations=START_ITERATIONS)
     # The history's first entry is the start (alpha in mm, the cascade's k components).
     np.testing.assert_allclose(r.history_alpha[0, :k], alpha[:k], rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(r.history_pose[0][:6], pose.vector, rtol=1e-5, atol=1e-4)

@@ -14,6 +14,7 @@ nearest each image point.
 from __future__ import annotations
 
 import weakref
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -63,12 +64,55 @@ def contour_candidates(model, band_mm=None):
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class CandidateTable:
+    """Outline candidates as one padded table, so that every jaw point is picked at once.
+
+    Attributes
+    ----------
+    landmarks : (J,) int
+        iBUG indices, in the candidates' order.
+    index : (J, c) int
+        Candidate rows per landmark, padded with the landmark's first candidate.
+    valid : (J, c) bool
+        Where ``index`` is a candidate rather than padding.
+    """
+
+    landmarks: np.ndarray
+    index: np.ndarray
+    valid: np.ndarray
+
+    @classmethod
+    def of(cls, candidates):
+        """The table of a ``{iBUG index: (c,) int}`` mapping (:func:`contour_candidates`)."""
+        keys = list(candidates)
+        width = max((len(candidates[i]) for i in keys), default=1)
+        index = np.zeros((len(keys), width), dtype=np.int64)
+        valid = np.zeros((len(keys), width), dtype=bool)
+        for row, i in enumerate(keys):
+            c = np.asarray(candidates[i], dtype=np.int64)
+            index[row], valid[row, : len(c)] = c[0], True
+            index[row, : len(c)] = c
+        return cls(np.asarray(keys, dtype=np.int64), index, valid)
+
+    def pick(self, vertices, rotation):
+        """(J,) int: the row of ``vertices`` each landmark takes under ``rotation`` (see :func:`outline_vertices`)."""
+        rotation = np.asarray(rotation)
+        axis = rotation[:2, 0] / max(np.linalg.norm(rotation[:2, 0]), 1e-12)
+        pts = vertices[self.index]  # (J, c, 3)
+        # A strip lies wholly on its side of the face (at least half the landmark's |x| out).
+        side = np.sign(np.sum(pts[..., 0] * self.valid, axis=1))
+        # The image position along the face's horizontal axis, (R v)[:2] @ axis, for every candidate.
+        out = np.where(self.valid, side[:, None] * (pts @ (rotation[:2].T @ axis)), -np.inf)
+        return self.index[np.arange(len(self.index)), np.argmax(out, axis=1)]
+
+
 def outline_vertices(candidates, vertices, rotation):
     """The candidate of each jaw landmark that lies on the outline under ``rotation``.
 
     Parameters
     ----------
-    candidates : dict of int -> (c,) int
+    candidates : dict of int -> (c,) int, or CandidateTable
         From :func:`contour_candidates` (or indices into ``vertices`` alike).
     vertices : (n, 3) float, mm, model frame
         The shape.
@@ -79,12 +123,5 @@ def outline_vertices(candidates, vertices, rotation):
     dict of int -> int
         iBUG index to vertex index.
     """
-    rotation = np.asarray(rotation)
-    axis = rotation[:2, 0] / max(np.linalg.norm(rotation[:2, 0]), 1e-12)
-    out = {}
-    for i, cand in candidates.items():
-        pts = vertices[cand]
-        # A strip lies wholly on its side of the face (at least half the landmark's |x| out).
-        side = np.sign(pts[:, 0].mean())
-        out[i] = int(cand[np.argmax(side * ((pts @ rotation.T)[:, :2] @ axis))])
-    return out
+    table = candidates if isinstance(candidates, CandidateTable) else CandidateTable.of(candidates)
+    return dict(zip(table.landmarks.tolist(), table.pick(vertices, rotation).tolist()))

@@ -11,9 +11,15 @@
 
 from __future__ import annotations
 
+import weakref
+from dataclasses import dataclass, replace
+
 import numpy as np
 
+from d3dmm.core.contour import CandidateTable
 from d3dmm.core.landmarks import check_landmarks
+from d3dmm.core.pose import WeakPerspectivePose
+from d3dmm.core.rotation import matrix_to_rotvec
 from d3dmm.fit.posefit import fit_pose, projection_jacobian
 from d3dmm.optim.gauss_newton import GaussianPrior, Residuals, RotationBlock, State, solve
 
@@ -27,10 +33,10 @@ def _usable(model, landmarks):
     return landmarks, use
 
 
-def mean_shape_fit(model, landmarks):
-    """``(alpha = 0, pose)``: the mean shape posed by the landmarks."""
+def mean_shape_fit(model, landmarks, iterations=4):
+    """``(alpha = 0, pose)``: the mean shape posed by the landmarks (``iterations``: :func:`fit_pose`'s)."""
     landmarks, use = _usable(model, landmarks)
-    return np.zeros(model.n_components), fit_pose(model.landmarks()[use], landmarks[use])
+    return np.zeros(model.n_components), fit_pose(_plan(model, use, 0, None).mean, landmarks[use], iterations=iterations)
 
 
 def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations=10, pose=None, contour=None):
@@ -61,40 +67,28 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     alpha : (k,) float, mm (all model components; those not fitted are 0)
     pose : WeakPerspectivePose
     """
-    from d3dmm.core.pose import WeakPerspectivePose
-    from d3dmm.core.rotation import matrix_to_rotvec
-
     landmarks, use = _usable(model, landmarks)
     k = model.n_components if n_components is None else min(n_components, model.n_components)
-    sub = model.landmark_submodel(use, k)
-    basis = sub.basis.reshape(len(use), 3, k)
-    mean = sub.mean
+    plan = _plan(model, use, k, contour)
+    mean, basis = plan.mean, plan.basis
+    if plan.table is not None:
+        mean, basis = mean.copy(), basis.copy()  # the jaw's rows change with the outline
     target = landmarks[use]
     prior = lam / model.variances[:k]
     if pose is None:
         pose = fit_pose(mean, target)
-    if contour is not None:
-        from d3dmm.core.contour import outline_vertices
-
-        contour = {i: c for i, c in contour.items() if i in set(use.tolist())}
-        rows_of = {i: int(np.flatnonzero(use == i)[0]) for i in contour}
-        every = np.unique(np.concatenate(list(contour.values()))) if contour else np.zeros(0, int)
-        local = model.submodel(every, k)
-        local_basis = local.basis.reshape(-1, 3, k)
-        contour = {i: np.searchsorted(every, c) for i, c in contour.items()}  # indices into `every`
-        mean, basis = mean.copy(), basis.copy()
 
     def residuals(state):
         # Parameters (alpha, log s, rotation vector, t), the rotation applied on the left.
         alpha, log_s, rot, t = state.x[:k], state.x[k], state.rotation, state.x[k + 4 :]
-        if contour:
+        if plan.table is not None:
             # The jaw's vertices follow the outline of the current shape at the current pose.
-            shape = local.mean + local_basis @ alpha
-            for i, j in outline_vertices(contour, shape, rot).items():
-                mean[rows_of[i]] = local.mean[j]
-                basis[rows_of[i]] = local_basis[j]
+            picked = plan.table.pick(plan.local_mean + (plan.local_basis.reshape(-1, k) @ alpha).reshape(-1, 3), rot)
+            mean[plan.rows] = plan.local_mean[picked]
+            basis[plan.rows] = plan.local_basis[picked]
         s = np.exp(log_s)
-        x = (mean + basis @ alpha) @ rot.T  # (L, 3), rotated shape
+        # 2D products: numpy's stacked (L, 3, k) @ (k,) is several times slower.
+        x = (mean + (basis.reshape(-1, k) @ alpha).reshape(-1, 3)) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
         return Residuals(r, projection_jacobian(x, s, rot, basis).reshape(-1, k + 6))
 
@@ -107,10 +101,62 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     return full, WeakPerspectivePose(float(log_s), matrix_to_rotvec(fit.rotation), float(t[0]), float(t[1]), 0.0)
 
 
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """What a landmark fit needs of the model for one landmark set, kept between fits.
+
+    ``mean (L, 3)`` and ``basis (L, 3, k)`` are the landmarks' rows; with outline candidates,
+    ``table`` indexes ``local_mean (V, 3)`` and ``local_basis (V, 3, k)`` (every candidate
+    vertex) and ``rows (J,)`` are the jaw landmarks' rows in ``mean``.
+    """
+
+    mean: np.ndarray
+    basis: np.ndarray
+    table: CandidateTable | None = None
+    rows: np.ndarray | None = None
+    local_mean: np.ndarray | None = None
+    local_basis: np.ndarray | None = None
+
+
+_PLANS = weakref.WeakKeyDictionary()  # model -> {(landmarks, k, candidates): _Plan}
+_MAX_PLANS = 64  # per model: landmark sets differ only where points are missing
+
+
+def _plan(model, use, k, contour):
+    """The cached :class:`_Plan` of ``model`` for the landmarks ``use`` (iBUG), ``k`` components."""
+    if contour is not None:
+        contour = {i: np.asarray(c) for i, c in contour.items() if i in set(use.tolist())}
+    key = (use.tobytes(), k, None if contour is None else tuple((i, c.tobytes()) for i, c in sorted(contour.items())))
+    plans = _PLANS.setdefault(model, {})
+    if key in plans:
+        return plans[key]
+    sub = model.landmark_submodel(use, k)
+    plan = _Plan(sub.mean, sub.basis.reshape(len(use), 3, k))
+    if contour:
+        every = np.unique(np.concatenate(list(contour.values())))
+        local = model.submodel(every, k)
+        # Candidates as indices into `every`.
+        table = CandidateTable.of({i: np.searchsorted(every, c) for i, c in contour.items()})
+        rows = np.array([int(np.flatnonzero(use == i)[0]) for i in table.landmarks.tolist()])
+        plan = replace(plan, table=table, rows=rows, local_mean=local.mean, local_basis=local.basis.reshape(-1, 3, k))
+    if len(plans) >= _MAX_PLANS:
+        plans.clear()
+    plans[key] = plan
+    return plan
+
+
 START_KINDS = ("landmark_fit", "landmark_contour_fit", "mean_shape")
 
+# The start's Gauss-Newton steps. Its shape, rotation and jaw vertices are coupled, so the fit
+# converges linearly (about 0.8 per step on annotated renders); 4 steps leave its landmarks within
+# 0.25 px and its shape within 0.25 standard deviations of the converged fit (measured on renders:
+# at most 0.20 and 0.20, against 0.05 and 0.05 at 10 steps), far below the landmarks' own noise,
+# at 2.5 times less time.
+START_ITERATIONS = 4
+POSE_ITERATIONS = 1  # the pose only seeds the joint fit, which refines it
 
-def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
+
+def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, iterations=START_ITERATIONS):
     """The cascade's starting estimate from 2D landmarks.
 
     Parameters
@@ -127,13 +173,15 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
     sigma_mm : float, mm
         The landmarks' noise on the face (``landmark_fit``): the prior's weight is
         ``(sigma_mm * s)^2`` px^2, with ``s`` the mean shape's pose scale in px per mm.
+    iterations : int
+        The landmark fit's Gauss-Newton steps (see ``START_ITERATIONS``).
 
     Returns
     -------
     alpha_std : (n_shape,) float, standard deviations
     pose : WeakPerspectivePose, px
     """
-    alpha, pose = mean_shape_fit(model, landmarks)
+    alpha, pose = mean_shape_fit(model, landmarks, POSE_ITERATIONS if kind != "mean_shape" else 4)
     k = min(n_shape, model.n_components)
     if kind in ("landmark_fit", "landmark_contour_fit"):
         contour = None
@@ -142,8 +190,7 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0):
 
             contour = contour_candidates(model)  # cached per model
         alpha, pose = landmark_linear_fit(model, landmarks, lam=(sigma_mm * np.exp(pose.log_scale)) ** 2,
-                                          n_components=k, pose=pose,
-                                          contour=contour)
+                                          n_components=k, pose=pose, contour=contour, iterations=iterations)
     elif kind != "mean_shape":
         raise ValueError(f"cascade start: expected one of {', '.join(START_KINDS)}, got {kind!r}")
     out = np.zeros(n_shape)
