@@ -64,3 +64,43 @@ def worker_task(in_pool, one_blas_thread=None):
     single = in_pool if one_blas_thread is None else one_blas_thread
     with threadpool_limits(limits=1) if single else nullcontext():
         yield
+
+
+@contextmanager
+def task_backend(scheduler=None, option="--scheduler"):
+    """Where a batch's joblib tasks run: local worker processes, or the Dask cluster at ``scheduler``.
+
+    Inside the context, ``joblib.Parallel(n_jobs=-1)`` runs its tasks on the cluster (every
+    worker); without a scheduler nothing changes. The cluster's workers must see the same
+    paths (a shared file system), as the tasks read and write files.
+
+    Parameters
+    ----------
+    scheduler : str, optional
+        A Dask scheduler's address (``tcp://host:8786``).
+    option : str
+        What the address was given as, for the error.
+
+    Raises
+    ------
+    ValueError
+        ``"--scheduler ADDRESS: no Dask scheduler answers there (...)"`` when it cannot be reached.
+    """
+    if scheduler is None:
+        yield
+        return
+    from dask.distributed import Client
+    from joblib import parallel_config
+
+    try:
+        client = Client(scheduler, timeout=CONNECT_SECONDS)
+    except (OSError, TimeoutError) as e:
+        raise ValueError(f"{option} {scheduler}: no Dask scheduler answers there ({e})") from None
+    try:
+        with parallel_config(backend="dask"):
+            yield
+    finally:
+        client.close()
+
+
+CONNECT_SECONDS = 10  # a cluster that does not answer in this long is taken for none

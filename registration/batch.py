@@ -11,7 +11,6 @@ from __future__ import annotations
 import sys
 import time
 import traceback
-from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from d3dmm.io.model_io import model_fingerprint, save_model_npz
 from d3dmm.io.models import cached_model, load_model
 from d3dmm.io.sample import LANDMARK_CONVENTIONS, load_sample
 from d3dmm.io.targets import Target, load_target, save_target
-from d3dmm.workers import worker_task
+from d3dmm.workers import task_backend, worker_task
 
 from .config import RegistrationConfig
 from .curvature import NoFaceError
@@ -143,7 +142,7 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
         the scan residual, of the template-to-fit RMS and, for synthetic data, of the
         targets' distance to the truth over all vertices and over the scan-visible face.
     """
-    from joblib import Parallel, delayed, parallel_config
+    from joblib import Parallel, delayed
     from tqdm import tqdm
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
@@ -179,21 +178,10 @@ def register_dataset(data_dir, out_dir, model=None, config=None, n_jobs=1, sched
     calls = (delayed(register_one)(str(model_path), str(s), str(target_path(out_dir, s)), config_dict, single,
                                    convention)
              for s in todo)
-    context = nullcontext()
-    client = None
-    if scheduler is not None:
-        from dask.distributed import Client
-
-        client = Client(scheduler)
-        context = parallel_config(backend="dask")
-    try:
-        with context:
-            jobs = Parallel(n_jobs=-1 if scheduler else n_jobs, return_as="generator_unordered")(calls)
-            for record in tqdm(jobs, total=len(todo), desc="register", unit="scan", disable=not progress):
-                records.append(record)
-    finally:
-        if client is not None:
-            client.close()
+    with task_backend(scheduler):
+        jobs = Parallel(n_jobs=-1 if scheduler else n_jobs, return_as="generator_unordered")(calls)
+        for record in tqdm(jobs, total=len(todo), desc="register", unit="scan", disable=not progress):
+            records.append(record)
     elapsed = time.perf_counter() - start
     ok = [r for r in records if r["ok"]]
     failures = [{"sample": r["sample"], "error": r["error"]} for r in records if not r["ok"]]

@@ -1,5 +1,6 @@
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +131,52 @@ def test_learning_curve_trains_on_the_first_n_identities_and_resumes(tmp_path):
     with pytest.raises(ValueError, match="at least 5 .*, got \\[3, 6\\]"):
         learning_curve(config, tmp_path / "lc2", [3, 6], test_identities=4, progress=False)
     assert not (tmp_path / "lc2").exists()
+
+
+def _dask_config(tmp_path, jobs):
+    path = tmp_path / f"dask{jobs}.toml"
+    path.write_text(CONFIG + f'fold_jobs = {jobs}\nmethods = ["ours", "landmark", "targets"]\n')
+    return load_config(path)
+
+
+@pytest.mark.slow  # two cross-validations and a cluster; `make test-all`
+def test_crossval_and_learning_curve_on_a_local_dask_cluster_equal_the_local_runs(tmp_path):
+    import shutil
+
+    distributed = pytest.importorskip("distributed")
+    from d3dmm.training.learning_curve import learning_curve
+
+    local, remote = tmp_path / "local", tmp_path / "remote"
+    crossval(_dask_config(tmp_path, 2), local, progress=False)
+    remote.mkdir()
+    for part in ("data", "targets"):  # the same data and targets: the folds are what runs on the cluster
+        shutil.copytree(local / part, remote / part)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        crossval(_dask_config(tmp_path, 2), remote, progress=False, scheduler=cluster.scheduler_address)
+        on_cluster = learning_curve(_dask_config(tmp_path, 1), tmp_path / "lc_remote", [3, 5], test_identities=3,
+                                    progress=False, scheduler=cluster.scheduler_address)
+    a, b = (_untimed(json.loads((d / "results.json").read_text())) for d in (local, remote))
+    for row in a["samples"] + b["samples"]:
+        row["sample"] = Path(row["sample"]).name  # the runs' own directories
+    assert a["samples"] == b["samples"] and a["summary"] == b["summary"] and len(a["samples"]) == 18
+    here = learning_curve(_dask_config(tmp_path, 1), tmp_path / "lc_local", [3, 5], test_identities=3, progress=False)
+    assert _untimed([p["summary"] for p in here]) == _untimed([p["summary"] for p in on_cluster])
+
+
+def _untimed(record):
+    """``record`` without its timings (``seconds``), which differ from run to run."""
+    if isinstance(record, dict):
+        return {k: _untimed(v) for k, v in record.items() if k != "seconds" and not k.endswith("_seconds")}
+    if isinstance(record, list):
+        return [_untimed(v) for v in record]
+    return record
+
+
+def test_a_cluster_that_does_not_answer_is_a_clear_error(tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    import d3dmm.workers as workers
+
+    monkeypatch.setattr(workers, "CONNECT_SECONDS", 1)
+    with pytest.raises(ValueError, match=r"^--scheduler tcp://127\.0\.0\.1:9: no Dask scheduler answers there \("):
+        with workers.task_backend("tcp://127.0.0.1:9"):
+            pass

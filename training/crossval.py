@@ -10,7 +10,6 @@ resumes with the folds still missing.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,9 @@ from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.evaluation.protocol import SampleScorer
 from d3dmm.io.sample import load_image_and_landmarks, load_sample
 from d3dmm.io.targets import load_target
+from d3dmm.workers import task_backend
 
+from .config import run_settings
 from .detector import disturb_box
 from .methods.base import Start, TrainingSet, posed
 from .methods.registry import REFERENCE, REGIONS, methods_of, ordered, resolve
@@ -393,8 +394,12 @@ def _fold_rows(path):
              for k, v in row.items()} for row in rows]
 
 
-def crossval(config, out, progress=True):
+def crossval(config, out, progress=True, scheduler=None):
     """Run the cross-validation of ``config`` into ``out`` (data, targets, folds, results).
+
+    ``scheduler``: a Dask scheduler's address; the registration and the folds then run as tasks
+    on that cluster (each fold in a worker, one thread), the rest here. Its results are the
+    same as a local run's with ``fold_jobs`` above 1 (each fold in its own one-thread process).
 
     Returns
     -------
@@ -408,10 +413,10 @@ def crossval(config, out, progress=True):
     classes, skipped = resolve(config.evaluation.methods)  # before any work
     check_updater(config.cascade.updater)
     out = Path(out)
-    guard_settings(out / "settings.json", {"config": asdict(config)}, f"{out} holds a run with other settings")
+    guard_settings(out / "settings.json", {"config": run_settings(config)}, f"{out} holds a run with other settings")
     synthesize(config, out / "data", n_jobs=config.evaluation.register_jobs, progress=progress)
     summary = register_dataset(out / "data", out / "targets", config=config.registration,
-                               n_jobs=config.evaluation.register_jobs, progress=progress)
+                               n_jobs=config.evaluation.register_jobs, scheduler=scheduler, progress=progress)
     data = Dataset(out / "data", out / "targets")
     model = load_model_npz(data.model_path)
     files, targets, idents = [], [], []
@@ -424,12 +429,13 @@ def crossval(config, out, progress=True):
     slow = slow_subset(len(files), config.evaluation.slow_subset, config.evaluation.seed)
     paths = [out / "folds" / f"fold{fold:02d}.json" for fold in range(config.evaluation.folds)]
     todo = [fold for fold, path in enumerate(paths) if _fold_rows(path) is None]
-    jobs = config.evaluation.fold_jobs
-    calls = (delayed(_run_and_write)(model, files, targets, fold_of, fold, config, out, classes, slow, jobs > 1)
+    jobs = -1 if scheduler else min(config.evaluation.fold_jobs, max(len(todo), 1))
+    pooled = scheduler is not None or config.evaluation.fold_jobs > 1  # one thread a fold, as in a pool
+    calls = (delayed(_run_and_write)(model, files, targets, fold_of, fold, config, out, classes, slow, pooled)
              for fold in todo)
     with tqdm(total=config.evaluation.folds, initial=config.evaluation.folds - len(todo), desc="folds",
-              disable=not progress) as bar:
-        for _ in Parallel(n_jobs=min(jobs, max(len(todo), 1)), return_as="generator_unordered")(calls):
+              disable=not progress) as bar, task_backend(scheduler):
+        for _ in Parallel(n_jobs=jobs, return_as="generator_unordered")(calls):
             bar.update(1)
     rows = []
     for path in paths:

@@ -9,18 +9,19 @@ it finishes, so a long run resumes with the sizes still missing (``d3dmm learnin
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from joblib import Parallel, delayed
 from tqdm import tqdm
 
 from d3dmm.io.dataset import Dataset, guard_settings
 from d3dmm.io.fileio import read_json, write_json
 from d3dmm.io.model_io import load_model_npz
 from d3dmm.io.targets import load_target
+from d3dmm.workers import task_backend
 
-from .config import MAXIMA
+from .config import MAXIMA, run_settings
 from .crossval import run_fold, summarise
 from .methods.registry import REGIONS, label, ordered, resolve
 
@@ -41,7 +42,7 @@ def check_sizes(sizes, minimum=2):
     return sizes
 
 
-def learning_curve(config, out, sizes, test_identities=100, progress=True):
+def learning_curve(config, out, sizes, test_identities=100, progress=True, scheduler=None):
     """Run the learning curve of ``config`` into ``out``.
 
     Parameters
@@ -55,6 +56,9 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
     sizes : list of int
         Training identity counts.
     test_identities : int
+    scheduler : str, optional
+        A Dask scheduler's address: the registration and the sizes run as tasks on that
+        cluster (each size in a worker, one thread); else here, one size after another.
 
     Returns
     -------
@@ -75,12 +79,12 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
     config.data.samples_per_identity = 1
     config.data.validate("learning curve (--sizes plus --test-identities): [data]")
     # More sizes may be added to a run; other data or test settings may not.
-    guard_settings(out / "settings.json", {"config": asdict(config), "test_identities": test_identities},
+    guard_settings(out / "settings.json", {"config": run_settings(config), "test_identities": test_identities},
                    f"{out} holds a learning curve with other settings (the largest size and the test identities "
                    "fix the data)")
     synthesize(config, out / "data", n_jobs=config.evaluation.register_jobs, progress=progress)
     register_dataset(out / "data", out / "targets", config=config.registration,
-                     n_jobs=config.evaluation.register_jobs, progress=progress)
+                     n_jobs=config.evaluation.register_jobs, scheduler=scheduler, progress=progress)
     data = Dataset(out / "data", out / "targets")
     model = load_model_npz(data.model_path)
     idents = sorted({e["identity"] for e in data.entries})
@@ -91,25 +95,41 @@ def learning_curve(config, out, sizes, test_identities=100, progress=True):
         (test if entry["identity"] in test_set else pool).append(len(files))
         files.append(data.sample_path(entry))
         targets.append((t.alpha, t.pose))
-    points = []
-    for n in tqdm(sizes, desc="learning curve", disable=not progress):
-        path = out / "points" / f"n{n:06d}.json"
-        if not path.is_file():
-            if n > len(pool):
-                raise ValueError(f"learning curve: size {n} exceeds the {len(pool)} registered training identities")
-            fold_of = np.full(len(files), UNUSED)
-            fold_of[pool[:n]] = TRAIN_FOLD
-            fold_of[test] = TEST_FOLD
-            record = run_fold(model, files, targets, fold_of, TEST_FOLD, config, config.evaluation.seed,
-                              methods=classes)
-            rows = record["samples"]
-            write_json(path, {"identities": n, "summary": summarise(rows, config.evaluation.bootstrap,
-                                                                    config.evaluation.seed, record["methods"]),
-                              "test_samples": len(rows), "cascade_stage_errors": record["cascade_stage_errors"]})
-        points.append(read_json(path, "learning curve point"))
+    todo = [n for n in sizes if not _point_path(out, n).is_file()]
+    for n in todo:
+        if n > len(pool):
+            raise ValueError(f"learning curve: size {n} exceeds the {len(pool)} registered training identities")
+    calls = (delayed(_run_size)(model, files, targets, pool, test, n, config, out, scheduler is not None)
+             for n in todo)
+    with tqdm(total=len(sizes), initial=len(sizes) - len(todo), desc="learning curve", disable=not progress) as bar, \
+            task_backend(scheduler):
+        for _ in Parallel(n_jobs=-1 if scheduler else 1, return_as="generator_unordered")(calls):
+            bar.update(1)
+    points = [read_json(_point_path(out, n), "learning curve point") for n in sizes]
     write_json(out / "learning_curve.json", {"points": points, "test_identities": test_identities})
     plot_learning_curve(points, out / "learning_curve.png")
     return points
+
+
+def _point_path(out, n):
+    return Path(out) / "points" / f"n{n:06d}.json"
+
+
+def _run_size(model, files, targets, pool, test, n, config, out, own_process):
+    """One size: a fitter and the baselines from the first ``n`` training identities, scored on the test ones."""
+    from d3dmm.workers import worker_task
+
+    classes, _ = resolve(config.evaluation.methods)
+    fold_of = np.full(len(files), UNUSED)
+    fold_of[pool[:n]] = TRAIN_FOLD
+    fold_of[test] = TEST_FOLD
+    with worker_task(own_process):
+        record = run_fold(model, files, targets, fold_of, TEST_FOLD, config, config.evaluation.seed, methods=classes)
+    rows = record["samples"]
+    write_json(_point_path(out, n), {"identities": n, "summary": summarise(rows, config.evaluation.bootstrap,
+                                                                          config.evaluation.seed, record["methods"]),
+                                     "test_samples": len(rows), "cascade_stage_errors": record["cascade_stage_errors"]})
+    return n
 
 
 def plot_learning_curve(points, path):
