@@ -10,6 +10,8 @@ bins, cell means), and the tests check the cells against it.
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 
@@ -18,18 +20,20 @@ N_BINS = 9
 _EDGE_COS = np.cos(np.deg2rad(np.arange(1, N_BINS) * 180.0 / N_BINS))
 
 
-def orientation_channels(gray):
+def orientation_channels(gray, out=None):
     """Gradient magnitude split into orientation bins.
 
     Parameters
     ----------
     gray : (H, W) float
+    out : (H * W * 9,) float32, optional
+        Where to write them (overwritten): a buffer reused between images.
 
     Returns
     -------
     (H, W, 9) float32
         Channel ``b`` holds the magnitude of pixels whose unsigned orientation is in
-        ``[20 b, 20 (b + 1))`` degrees (0 elsewhere).
+        ``[20 b, 20 (b + 1))`` degrees (0 elsewhere); a view of ``out`` when given.
     """
     gray = np.asarray(gray, dtype=np.float32)
     g_row = np.zeros_like(gray)
@@ -47,9 +51,24 @@ def orientation_channels(gray):
         bins += folded <= edge * magnitude
     # A zero gradient passes every edge; it belongs in bin 0 (its magnitude is 0 anyway).
     bins[magnitude == 0] = 0
-    out = np.zeros(gray.size * N_BINS, np.float32)
+    if out is None:
+        out = np.zeros(gray.size * N_BINS, np.float32)
+    else:
+        out.fill(0.0)
     out[np.arange(gray.size) * N_BINS + bins.reshape(-1)] = magnitude.reshape(-1)
     return out.reshape(gray.shape + (N_BINS,))
+
+
+_scratch = threading.local()
+
+
+def _channel_buffer(size):
+    """This thread's buffer for ``size`` orientation values. A fresh one per image costs more than
+    the binning itself where the system maps large allocations anew each time (a page fault per 4 kB)."""
+    buf = getattr(_scratch, "buffer", None)
+    if buf is None or buf.size != size:
+        buf = _scratch.buffer = np.zeros(size, np.float32)
+    return buf
 
 
 class HogImage:
@@ -63,7 +82,9 @@ class HogImage:
     """
 
     def __init__(self, gray, compact=False):
-        self._set_channels(orientation_channels(gray), compact)
+        gray = np.asarray(gray)
+        # The channels live only until their integral is taken: one buffer per thread serves every image.
+        self._set_channels(orientation_channels(gray, _channel_buffer(gray.size * N_BINS)), compact)
 
     def _set_channels(self, channels, compact=False):
         h, w = channels.shape[:2]
@@ -95,12 +116,22 @@ class HogImage:
         h, w = self.shape
         half = n_cells * cell_px / 2.0
         offsets = np.arange(n_cells + 1) * cell_px
-        x_edges = np.clip(np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets, 0, w)
-        y_edges = np.clip(np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets, 0, h)
+        x_edges = np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets
+        y_edges = np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets
+        # Most fits keep every cell inside the image: then each holds cell_px^2 pixels, and the
+        # clipping and per-cell areas (a third of this method's time) are skipped.
+        inside = x_edges[:, 0].min() >= 0 and y_edges[:, 0].min() >= 0 and x_edges[:, -1].max() <= w \
+            and y_edges[:, -1].max() <= h
+        if not inside:
+            x_edges = np.minimum(np.maximum(x_edges, 0), w)
+            y_edges = np.minimum(np.maximum(y_edges, 0), h)
         # One gather of the (n_cells + 1)^2 cell corners per point, then differences.
         flat = y_edges[:, :, None] * (w + 1) + x_edges[:, None, :]
         corners = np.take(self._rows, flat, axis=0)  # (L, n+1, n+1, 9); take beats 2-D fancy indexing
-        sums = corners[:, 1:, 1:] - corners[:, :-1, 1:] - corners[:, 1:, :-1] + corners[:, :-1, :-1]
+        across = corners[:, :, 1:] - corners[:, :, :-1]  # two differences rather than three sums
+        sums = across[:, 1:] - across[:, :-1]
+        if inside:
+            return sums / float(cell_px * cell_px)
         dy = np.diff(y_edges, axis=1)[:, :, None]
         dx = np.diff(x_edges, axis=1)[:, None, :]
         return sums / np.maximum(dy * dx, 1)[..., None]
