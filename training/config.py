@@ -1,8 +1,8 @@
 """The whole TOML configuration: the sections read by training, and the one strict reader of a file.
 
-``[data]``, ``[cascade]``, ``[evaluation]`` and ``[mff]`` are defined here, ``[model]`` in
+``[data]``, ``[cascade]``, ``[evaluation]``, ``[mff]`` and ``[aam]`` are defined here, ``[model]`` in
 ``d3dmm.config`` and ``[registration]`` in ``d3dmm.registration.config``; :class:`Config` holds
-all six, and :func:`load_config` reads a file strictly (see ``d3dmm.config.read_sections``).
+all seven, and :func:`load_config` reads a file strictly (see ``d3dmm.config.read_sections``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ MAXIMA = {"data": {"identities": 100_000, "samples_per_identity": 100, "samples"
                       "shape_components": 1000, "min_identities": 100_000, "min_samples": 1_000_000},
           "evaluation": {"folds": 100, "lambda_samples": 100_000, "bootstrap": 100_000, "register_jobs": 256,
                          "fold_jobs": 256, "slow_subset": 1_000_000},
-          "mff": {"shape_components": 1000, "albedo_components": 1000, "vertices": 1_000_000}}
+          "mff": {"shape_components": 1000, "albedo_components": 1000, "vertices": 1_000_000},
+          "aam": {"levels": 6, "shape_components": 1000, "appearance_components": 1000, "cootes_perturbations": 100,
+                  "iterations": 1000}}
 
 
 def check_maxima(section, where, obj):
@@ -116,6 +118,9 @@ class CascadeConfig:
     updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
     per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
     photometric: bool = False  # disturb the cascade's training images as photos differ from renders
+    # Stream the cascade's training rows above this many augmented samples (memory bounded: no
+    # image's gradients held, moments instead of the feature matrix); 0: always.
+    stream_above: int = 2000
     detector_stages: int = 4
     detector_perturbations: int = 4
     min_identities: int = 5  # training refuses fewer (the held-out identities choose lambda and the stop)
@@ -142,6 +147,9 @@ class CascadeConfig:
         if self.features not in FEATURES:
             raise ValueError(f"{where} features: expected one of {', '.join(FEATURES)}, got {self.features!r}")
         # The updater is checked against training.regressors.LEARNERS where it is learned.
+        if self.stream_above < 0:
+            raise ValueError(f"{where} stream_above: expected a sample count >= 0 (0: always stream), "
+                             f"got {self.stream_above}")
 
 
 @dataclass
@@ -163,6 +171,10 @@ class EvaluationConfig:
     # samples, one fixed random subset (0: every sample); ratios against them use the same subset.
     slow_subset: int = 300
     fold_jobs: int = 1  # folds run at once, each in its own process with one thread
+    # Where every method's test landmarks come from, by the names `d3dmm fit --landmarker` uses:
+    # "ours" (the fold's landmark detector), "dlib" (dlib's 68-point predictor in the same box),
+    # "aam" (an AAM built per fold from the training images, [aam], started in the same box).
+    landmarker: str = "ours"
 
     def validate(self, where):
         if self.folds < 2:
@@ -175,7 +187,59 @@ class EvaluationConfig:
         check_positive(where, "fold_jobs", self.fold_jobs)
         if self.slow_subset < 0:
             raise ValueError(f"{where} slow_subset: expected 0 (every sample) or a positive count, got {self.slow_subset}")
+        if self.landmarker not in LANDMARKERS:
+            raise ValueError(f"{where} landmarker: expected one of {', '.join(LANDMARKERS)}, got {self.landmarker!r}")
         check_maxima("evaluation", where, self)
+        check_seed(where, "seed", self.seed)
+
+
+LANDMARKERS = ("ours", "dlib", "aam")
+
+
+@dataclass
+class AAMConfig:
+    """``[aam]``: an active appearance model (``d3dmm aam``; ``[evaluation] landmarker = "aam"``)."""
+
+    levels: int = 3  # pyramid levels (each half the last's resolution)
+    reference_size: float = 100.0  # the mean shape's landmark box's larger side in the reference frame, px
+    shape_components: int = 20
+    appearance_components: int = 40
+    appearance: str = "pca"  # the appearance model (training.aam.appearance): "pca", "ppca" or "bppca"
+    features: str = "grey"  # "grey" (normalised grey levels) or "igo" (image gradient orientations)
+    fitter: str = "simultaneous"  # the fitter the AAM's landmarker runs (icia, simultaneous, forward_additive, cootes)
+    iterations: int = 30  # at most, per level
+    starts: int = 9  # starts tried at the coarsest level (the box's, then shifted round it; d3dmm.aam.fitters)
+    cootes: bool = True  # learn the Cootes et al. (1998) update (the cootes fitter needs it)
+    cootes_perturbations: int = 10  # displaced starts per training image
+    cootes_scale: float = 0.1  # displacements uniform within +- these: relative scale,
+    cootes_rotation_deg: float = 8.0  # rotation,
+    cootes_shift: float = 0.08  # translation (of the reference size), and normal with these
+    cootes_shape_sd: float = 1.0  # standard deviations (in the modes' own) for the shape
+    cootes_appearance_sd: float = 0.5  # and the appearance
+    seed: int = 0
+
+    def validate(self, where):
+        for key in ("levels", "reference_size", "shape_components", "appearance_components", "iterations",
+                    "cootes_perturbations", "starts"):
+            check_positive(where, key, getattr(self, key))
+        check_at_most(where, "starts", self.starts, 9)
+        check_within(where, "reference_size", self.reference_size, 20.0, 400.0)
+        for key, high in (("cootes_scale", 0.5), ("cootes_rotation_deg", 45.0), ("cootes_shift", 0.5),
+                          ("cootes_shape_sd", 3.0), ("cootes_appearance_sd", 3.0)):
+            check_within(where, key, getattr(self, key), 0.0, high)
+        if self.features not in ("grey", "igo"):
+            raise ValueError(f"{where} features: expected one of grey, igo, got {self.features!r}")
+        from d3dmm.aam.model import FITTER_NAMES
+
+        if self.fitter not in FITTER_NAMES:
+            raise ValueError(f"{where} fitter: expected one of {', '.join(FITTER_NAMES)}, got {self.fitter!r}")
+        if self.fitter == "cootes" and not self.cootes:
+            raise ValueError(f"{where} fitter: 'cootes' needs cootes = true (its update is learned)")
+        from .aam.appearance import METHODS, PLANNED
+
+        if self.appearance not in METHODS + PLANNED:
+            raise ValueError(f"{where} appearance: expected one of {', '.join(METHODS)}, got {self.appearance!r}")
+        check_maxima("aam", where, self)
         check_seed(where, "seed", self.seed)
 
 
@@ -223,9 +287,22 @@ class Config:
     cascade: CascadeConfig = field(default_factory=CascadeConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     mff: MffConfig = field(default_factory=MffConfig)
+    aam: AAMConfig = field(default_factory=AAMConfig)
 
     def to_dict(self):
         return dataclasses.asdict(self)
+
+
+def run_settings(config):
+    """``config`` as the settings a run directory records (crossval, learning-curve): the keys
+    added with the AAM (``[evaluation] landmarker``, ``[aam]``) only where they change the run, so a
+    directory made before them, or with their defaults, is still this run's."""
+    settings = dataclasses.asdict(config)
+    if settings["evaluation"]["landmarker"] == "ours":
+        del settings["evaluation"]["landmarker"]
+    if config.evaluation.landmarker != "aam":
+        del settings["aam"]
+    return settings
 
 
 def config_from_dict(data, source="config"):

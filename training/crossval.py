@@ -99,14 +99,17 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None,
     training = TrainingSet(model, images, [targets[i] for i in train_idx], config, detector, detector_report, selection)
     fitted = [cls(model, config).fit(training) for cls in methods]
     quick = [m for m in fitted if not m.slow]
+    landmarker = test_landmarker(config, detector, images)
     del images, training
     rows, kept = [], {m.name: ([], []) for m in fitted if m.in_figure}
     for i in test_idx:
         s = load_sample(files[i])
-        lm = detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+        lm = landmarker.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
         fits = {}
         row = score_sample(model, fitted if slow is None or slow[i] else quick, s, lm, targets[i], fits_out=fits)
         row.update(sample=str(files[i]), fold=int(fold), landmarks=np.round(lm, 2).tolist())
+        if getattr(landmarker, "results", None):
+            row["landmarker_converged"] = bool(landmarker.results[-1].converged)
         rows.append(row)
         for name, (alphas, poses) in kept.items():
             alphas.append(fits[name].alpha)
@@ -123,6 +126,30 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None,
         if hasattr(m, "report_"):
             record["cascade_stage_errors"] = m.report_["cascade_stage_errors"]
     return record
+
+
+def test_landmarker(config, detector, images=None):
+    """Where the test samples' landmarks come from (``[evaluation] landmarker``): the fold's
+    landmark detector (``ours``, the default), dlib's 68-point predictor in the same disturbed
+    landmark box (``dlib``), or an AAM built from the fold's training images (``aam``: ``[aam]``;
+    :class:`d3dmm.aam.landmarker.AAMLandmarker`, whose diverged fits keep their start shape)."""
+    name = config.evaluation.landmarker
+    if name == "ours":
+        return detector
+    if name == "dlib":
+        from d3dmm.fit.landmarker import make_landmarker
+
+        return make_landmarker("dlib", detector)
+    if images is None:
+        raise ValueError("[evaluation] landmarker = \"aam\": the AAM is built from each fold's training images, "
+                         "which d3dmm evaluate has not (use d3dmm crossval)")
+    from d3dmm.aam.landmarker import AAMLandmarker
+
+    from .aam import build_aam
+
+    aam = build_aam([s.image for s in images], np.array([s.landmarks for s in images]),
+                    [s.identity for s in images], config.aam, source="the fold's training images")
+    return AAMLandmarker(aam)
 
 
 def bootstrap_ratio(rows, method, region, n, seed, reference=REFERENCE):
@@ -236,6 +263,7 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
     slow = slow_subset(len(data.entries), config.evaluation.slow_subset, config.evaluation.seed)
     rng = np.random.default_rng(config.evaluation.seed)
     c = config.cascade
+    landmarker = test_landmarker(config, fitter.detector)
     rows, failures = [], []
     for k, entry in enumerate(tqdm(data.entries, desc="evaluate", unit="sample", disable=not progress)):
         path = data.sample_path(entry)
@@ -247,7 +275,7 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
                 if tpath.is_file():
                     t = load_target(tpath)
                     target = (t.alpha, t.pose)
-            lm = fitter.detector.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
+            lm = landmarker.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
             row = score_sample(model, methods if slow[k] else quick, s, lm, target)
             row["sample"] = str(path)
             rows.append(row)
@@ -476,6 +504,11 @@ def _target_notes(registration):
 def _method_notes(model, config, names):
     """Lines the report owes its reader about how the data were made and some methods ran."""
     notes = [f"Landmarks: `[data] landmarks = \"{config.data.landmarks}\"`."]
+    if config.evaluation.landmarker != "ours":
+        notes.append(f"Every method's test landmarks: `[evaluation] landmarker = \"{config.evaluation.landmarker}\"` "
+                     "(in the same disturbed landmark boxes as the fold's detector would have had)"
+                     + (f"; an AAM per fold, fitter `{config.aam.fitter}`, a diverged fit keeping its start shape."
+                        if config.evaluation.landmarker == "aam" else "."))
     if "mff" in names or "ours+mff" in names:
         from .mff import MultiFeatureFitter
 

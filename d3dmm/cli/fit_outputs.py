@@ -103,7 +103,7 @@ def remove_stale(stem, written):
     return stale
 
 
-def write_photo(stem, image, faces, outputs, info, face_detector="?"):
+def write_photo(stem, image, faces, outputs, info, face_detector="?", face_info=None):
     """Write one input's files: each face's (:meth:`d3dmm.fit.result.FitResult.save`, and the
     landmarker's points as ``_detected.pts`` with ``pts``) and, with ``overlay``, ``STEM_faces.png``
     with every face numbered; then remove what an earlier run left under its names (see above).
@@ -118,6 +118,8 @@ def write_photo(stem, image, faces, outputs, info, face_detector="?"):
         Fields of every face's JSON (the image path, the landmarker).
     face_detector : str
         The face detector's name, recorded with each face's box and score.
+    face_info : list of dict, optional
+        More fields per face (an AAM landmarker's ``landmarker_converged``).
 
     Returns
     -------
@@ -128,8 +130,10 @@ def write_photo(stem, image, faces, outputs, info, face_detector="?"):
     from d3dmm.io.pts import write_pts
 
     written = []
-    for (face, result), name in zip(faces, face_names(stem, len(faces))):
+    for k, ((face, result), name) in enumerate(zip(faces, face_names(stem, len(faces)))):
         record = dict(info)
+        if face_info is not None:
+            record.update(face_info[k])
         if face is not None:
             record.update(box=list(face.box), score=face.score, face_detector=face_detector)
         written += result.save(name, image, info=record, outputs=outputs)

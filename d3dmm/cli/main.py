@@ -53,6 +53,8 @@ def _cmd_synth(args):
     from d3dmm.training.config import load_config
 
     config = load_config(args.config)
+    if args.video:
+        return _synth_video(args, config)
     data = config.data
     for key in ("identities", "samples_per_identity", "seed"):
         value = getattr(args, key)
@@ -70,11 +72,89 @@ def _cmd_synth(args):
     return 1 if manifest["failures"] else 0
 
 
+def _synth_video(args, config):
+    """``d3dmm synth --video``: one identity's head moving through a video (training/video.py)."""
+    from d3dmm.training.video import synthesize_video
+
+    model, _ = _model(args, config)
+    data = config.data
+    seed = data.seed if args.seed is None else args.seed
+    manifest = synthesize_video(args.out, model, n_frames=args.frames, seed=seed, width=data.width,
+                                height=data.height)
+    print(json.dumps({"frames": manifest["settings"]["n_frames"], "events": manifest["events"]}))
+    return 0
+
+
+def _cmd_track(args):
+    from d3dmm.track.frames import FrameSource
+    from d3dmm.track.run import track
+
+    source = FrameSource(args.input)  # bad input is refused before the fitter loads
+    if args.method == "aam":
+        return _track_aam(args, source)
+    from d3dmm.fit.fitter import Fitter
+    from d3dmm.track.smoothing import PoseFilter
+    from d3dmm.track.tracker import Tracker
+
+    if args.fitter:
+        fitter = Fitter.load(args.fitter)
+        fitter_path = Path(args.fitter).resolve()
+    else:
+        from d3dmm.training.default_fitter import default_fitter_path
+
+        fitter = Fitter.default()
+        fitter_path = default_fitter_path()
+    from d3dmm.training.track_check import default_check  # learned on first use, cached
+
+    check = default_check(fitter_path, fitter)
+    smooth = PoseFilter(1.0, 0.0) if args.raw else PoseFilter()
+    tracker = Tracker(fitter, check=check, adapt=args.adapt, smooth=smooth)
+    summary = track(source, args.out, tracker, focal_px=args.focal_px, overlay=not args.no_overlay)
+    print(json.dumps({k: summary[k] for k in ("frames", "lost_frames", "lost_ranges")}
+                     | {"redetections": len(summary["redetections"]),
+                        "identity_settled": summary["identity"]["settled"]}))
+    return 0
+
+
+def _track_aam(args, source):
+    """``d3dmm track --method aam``: the AAM of ``--aam`` from frame to frame (d3dmm/track/aam_path.py)."""
+    import importlib.util
+
+    if importlib.util.find_spec("d3dmm.aam.fitters") is None:
+        raise ValueError("--method aam needs the AAM (d3dmm aam)")
+    if not args.aam:
+        raise ValueError("--method aam: give the AAM file with --aam PATH")
+    from d3dmm.aam.model import load_aam
+    from d3dmm.fit.fitter import Fitter
+    from d3dmm.track.aam_path import AAMTracker
+    from d3dmm.track.run import track
+
+    aam = load_aam(args.aam)
+    fitter = Fitter.load(args.fitter) if args.fitter else Fitter.default()
+    summary = track(source, args.out, AAMTracker(fitter, aam), focal_px=args.focal_px, overlay=not args.no_overlay)
+    print(json.dumps({k: summary[k] for k in ("frames", "lost_frames", "lost_ranges")}
+                     | {"redetections": len(summary["redetections"])}))
+    return 0
+
+
 def _cmd_model(args):
     from d3dmm.training.config import load_config
     from d3dmm.io.model_io import save_model_npz
 
-    model, _ = _model(args, load_config(args.config))
+    config = load_config(args.config)
+    report = None
+    if args.targets:
+        if not args.out:
+            raise ValueError("--targets: give --out MODEL.npz for the model learnt from the targets")
+        from d3dmm.training.model_building import build_model
+
+        template = _model(args, config)[0] if args.model else None
+        model, report = build_model(args.targets, data_dir=args.data, template=template, method=args.method,
+                                    n_components=args.components, missing=args.missing)
+    else:
+        if args.data:
+            raise ValueError("--data: only with --targets (the data set the targets were registered from)")
+        model, _ = _model(args, config)
     if args.out:
         save_model_npz(model, args.out)
     info = {
@@ -151,6 +231,29 @@ def train_report_path(fitter_path):
     return path.with_name(path.name + ".json") if path.suffix == ".json" else path.with_suffix(".json")
 
 
+def _cmd_aam(args):
+    from d3dmm.training.config import load_config
+
+    config = load_config(args.config)
+    import time
+
+    from d3dmm.aam.model import save_aam
+    from d3dmm.training.aam import build_aam, load_aam_images
+    from d3dmm.training.aam.appearance import check_method
+
+    if args.appearance is not None:
+        config.aam.appearance = args.appearance
+    check_method(config.aam.appearance)  # before the images are read
+    start = time.perf_counter()
+    images, shapes, identities = load_aam_images(args.data)
+    aam = build_aam(images, shapes, identities, config.aam, source=args.data, progress=True)
+    save_aam(aam, args.out)
+    levels = ", ".join(f"{info['pixels']} px" for info in aam.meta["per_level"])
+    print(f"wrote {args.out}: {len(images)} images of {len(set(identities))} identities, {aam.shape.n_modes} shape "
+          f"modes, {len(aam.levels)} levels ({levels}), {aam.features} features, {time.perf_counter() - start:.0f} s")
+    return 0
+
+
 # Exit codes: 1 some item of a batch failed (the others are done), 2 bad input or a file that
 # cannot be read or written (nothing done), 3 no face found in some image (d3dmm fit), 130 interrupted.
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NO_FACE, EXIT_INTERRUPTED = 1, 2, 3, 130
@@ -190,6 +293,15 @@ def _cmd_fit(args):
     outputs = check_outputs(args.outputs.split(",")) if args.outputs else DEFAULT_FIT_OUTPUTS
     if args.min_face is not None:
         check_min_face(args.min_face)
+    aam = None
+    if args.landmarker == "aam":
+        if not args.aam:
+            raise ValueError("--landmarker aam: needs --aam AAM.npz (made by d3dmm aam)")
+        from d3dmm.aam.model import load_aam
+
+        aam = load_aam(args.aam)  # a bad file is refused before a fitter is loaded or built
+    elif args.aam:
+        raise ValueError("--aam: only with --landmarker aam")
     # Every file's name before anything is written (fit_outputs: the rule for names that clash).
     names = plan_names(images)
     if args.fitter:
@@ -199,6 +311,8 @@ def _cmd_fit(args):
     if args.face_detector or args.min_face is not None:
         fitter.face_detector = make_face_detector(args.face_detector, min_face=args.min_face)
     out = Path(args.out)
+    if args.joint:
+        return _fit_joint(fitter, images, names, outputs, out, args)
     no_face = 0
     # A sample file's box is the landmark box the fitter's own detector learned; a photo's
     # landmarker is the best installed. Each is made once (dlib's loads a 100 MB model).
@@ -206,7 +320,7 @@ def _cmd_fit(args):
 
     def landmarker(kind, name):
         if kind not in landmarkers:
-            landmarkers[kind] = make_landmarker(name, fitter.detector)
+            landmarkers[kind] = make_landmarker(name, fitter.detector, aam=aam)
         return landmarkers[kind]
 
     for path, rel in zip(images, names):
@@ -232,6 +346,9 @@ def _cmd_fit(args):
             else:
                 image = read_image(path, args.max_pixels, checked=True)  # its header was checked above
                 fitter.landmarker = landmarker("photo", args.landmarker)
+            fits = getattr(fitter.landmarker, "results", None)  # an AAM's: one per face, in order
+            if fits is not None:
+                fits.clear()
             if image_box is not None:
                 faces = [(None, fitter.fit(image, box=image_box))]
             else:
@@ -247,7 +364,16 @@ def _cmd_fit(args):
                     faces = [faces[args.face]]
             info = {"image": str(path), "image_path": os.path.abspath(path),
                     "landmarker": getattr(fitter.landmarker, "name", "?")}
-            write_photo(stem, image, faces, outputs, info, getattr(fitter.face_detector, "name", "?"))
+            face_info = None
+            if fits is not None:
+                # A diverged AAM fit kept its start shape: said per face, the command still succeeds.
+                face_info = [{"landmarker_converged": bool(r.converged)} for r in fits[-len(faces):]]
+                for k, r in enumerate(fits[-len(faces):]):
+                    if not r.converged:
+                        which = "" if len(faces) == 1 else f" face {k}"
+                        print(f"{path}{which}: the AAM fit diverged ({r.reason}); its start shape is kept",
+                              file=sys.stderr)
+            write_photo(stem, image, faces, outputs, info, getattr(fitter.face_detector, "name", "?"), face_info)
             for k, (face, result) in enumerate(faces):
                 yaw, pitch, roll = result.yaw_pitch_roll
                 which = "" if len(faces) == 1 else f" face {k} (score {face.score:.2f})"
@@ -267,13 +393,33 @@ DEFAULT_FIT_OUTPUTS = frozenset({"overlay", "mesh", "pts", "json"})
 MAX_FACES = 100
 
 
+def _fit_joint(fitter, paths, names, outputs, out, args):
+    """``d3dmm fit --joint``: the images as views of one face, one shape for all (Fitter.fit_joint)."""
+    from d3dmm.fit.landmarker import make_landmarker
+    from d3dmm.io.image_io import read_image
+
+    if len(paths) < 2:
+        raise ValueError(f"--joint: expected at least 2 images of one face, got {len(paths)}")
+    if any(str(p).endswith(".npz") for p in paths):
+        raise ValueError("--joint: expected image files (not sample .npz files)")
+    if args.landmarker:
+        fitter.landmarker = make_landmarker(args.landmarker, fitter.detector)
+    images = [read_image(p, args.max_pixels, checked=True) for p in paths]
+    results = fitter.fit_joint(images)
+    for path, rel, image, result in zip(paths, names, images, results):
+        result.save(out / rel, image, {"image": str(path), "joint_views": [str(p) for p in paths]}, outputs)
+        yaw, pitch, roll = result.yaw_pitch_roll
+        print(f"{path}: yaw {yaw:.1f} pitch {pitch:.1f} roll {roll:.1f} (shape shared by {len(paths)} views)")
+    return 0
+
+
 def _cmd_crossval(args):
     from d3dmm.training.config import load_config
 
     config = load_config(args.config)
     from d3dmm.training.crossval import crossval
 
-    crossval(config, args.out)
+    crossval(config, args.out, scheduler=args.scheduler)
     print((Path(args.out) / "report.md").read_text())
     return 0
 
@@ -288,7 +434,7 @@ def _cmd_learning_curve(args):
         raise ValueError(f"--sizes: expected comma-separated integers, got {args.sizes!r}") from None
     from d3dmm.training.learning_curve import learning_curve
 
-    points = learning_curve(config, args.out, sizes, test_identities=args.test_identities)
+    points = learning_curve(config, args.out, sizes, test_identities=args.test_identities, scheduler=args.scheduler)
     for p in points:
         means = {m: round(v["face"], 3) for m, v in p["summary"].items()}
         print(json.dumps({"identities": p["identities"], "face_rmse_mm": means}))
@@ -324,7 +470,29 @@ def build_parser():
     p.add_argument("--seed", type=_int_at_least(0), help="data set seed")
     p.add_argument("--previews", action="store_true", help="also write preview PNGs")
     p.add_argument("-j", "--jobs", type=_int_at_least(1), default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("--video", action="store_true",
+                   help="a synthetic head-pose video instead: OUT/frames/*.png, OUT/truth.csv (pose per frame), "
+                        "OUT/video.json ([data] width, height and seed)")
+    p.add_argument("--frames", type=_int_at_least(70), default=300, metavar="N",
+                   help="--video: frames (at least 70; default 300)")
     p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("track", help="track the head pose through a video or a directory of frames",
+                       description="Writes OUT/track.csv (pose and landmarks per frame), OUT/track.json (where the "
+                                   "face was lost, the identity, the perspective pose), OUT/angles.png and an "
+                                   "overlay video; a rerun resumes an interrupted one.")
+    p.add_argument("input", metavar="VIDEO_OR_FRAMES", help="a video file OpenCV opens, or a directory of images")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--fitter", metavar="PATH", help="a fitter from d3dmm train (default: the built-in model's)")
+    p.add_argument("--method", choices=("ours", "aam"), default="ours",
+                   help="ours: the fitter's cascade (default); aam: an AAM from d3dmm aam (--aam)")
+    p.add_argument("--aam", metavar="PATH", help="--method aam: the AAM file (68 iBUG points)")
+    p.add_argument("--adapt", action="store_true", help="adapt the cascade's last stage to the video as it runs")
+    p.add_argument("--raw", action="store_true", help="no temporal smoothing of the pose")
+    p.add_argument("--focal-px", type=float, dest="focal_px", metavar="F",
+                   help="the camera's focal length for the perspective pose, px (default the frame width)")
+    p.add_argument("--no-overlay", action="store_true", dest="no_overlay", help="write no overlay video")
+    p.set_defaults(func=_cmd_track)
 
     p = sub.add_parser("register", help="register the model onto every scan of a data set (regression targets)",
                        description="Non-rigid ICP with a 3DMM prior: one target file per sample, resumable.")
@@ -375,19 +543,41 @@ def build_parser():
                    help="the files to write: overlay (STEM_overlay.png per face, STEM_faces.png), mesh (.ply), "
                         "pts (.pts, _detected.pts), json, depth (_depth.png 16-bit near bright, _depth.json), "
                         "npy (full-frame float depth in mm); default overlay,mesh,pts,json")
-    p.add_argument("--landmarker", choices=("dlib", "ours"),
+    p.add_argument("--landmarker", choices=("dlib", "ours", "aam"),
                    help="2D landmarks for photos: default dlib's 68-point predictor when installed, else the "
-                        "fitter's own detector (always for sample .npz files)")
+                        "fitter's own detector (always for sample .npz files); aam: an active appearance model "
+                        "(--aam), started from the face box as the fitter's own detector is")
+    p.add_argument("--aam", metavar="AAM.npz",
+                   help="the active appearance model of --landmarker aam (made by d3dmm aam); a fit that diverges "
+                        "keeps its start shape and STEM.json says \"landmarker_converged\": false")
     p.add_argument("--max-pixels", type=int, dest="max_pixels", default=100_000_000, metavar="N",
                    help="refuse images declaring more pixels than this, read from the header (default 1e8)")
+    p.add_argument("--joint", action="store_true",
+                   help="the images are views of one face: fit one shape for all and a pose per image")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_fit)
+
+    p = sub.add_parser("aam", help="build an active appearance model (a landmarker: d3dmm fit --landmarker aam)",
+                       description="Procrustes shape PCA with the similarity folded in, a Delaunay reference frame "
+                                   "per pyramid level, shape-free appearance PCA and the Cootes et al. (1998) "
+                                   "update, from images and their 68 iBUG landmarks; writes one .npz.")
+    _add_config(p)
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="a d3dmm data set (manifest.json), or a folder of images with .pts files beside them "
+                        "(NAME.jpg with NAME.pts, 68 points); at least 10 images")
+    p.add_argument("--out", required=True, metavar="AAM.npz")
+    p.add_argument("--appearance", metavar="METHOD",
+                   help="the appearance model: pca (default [aam] appearance), or ppca / bppca (probabilistic PCA with "
+                        "the pixels off an image missing)")
+    p.set_defaults(func=_cmd_aam)
 
     p = sub.add_parser("crossval", help="identity-disjoint cross-validation against the baselines",
                        description="Generates and registers the data if needed (reusing what exists), then per fold "
                                    "trains on the other identities and scores every method; resumable.")
     _add_config(p)
     p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="Dask scheduler address: register and run the folds on that cluster (shared file system)")
     p.set_defaults(func=_cmd_crossval)
 
     p = sub.add_parser("learning-curve", help="mean RMSE per method against the number of training identities",
@@ -399,6 +589,8 @@ def build_parser():
     p.add_argument("--sizes", default="100,200,400,800,1600,2400", metavar="N,N,...",
                    help="training identity counts (default 100,200,400,800,1600,2400)")
     p.add_argument("--test-identities", type=_int_at_least(1), default=100, metavar="N")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="Dask scheduler address: register and run the sizes on that cluster (shared file system)")
     p.set_defaults(func=_cmd_learning_curve)
 
     p = sub.add_parser("evaluate", help="score one trained fitter on a data set with the protocol",
@@ -410,22 +602,37 @@ def build_parser():
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("model", help="describe or export a morphable model",
-                       description="Build or load a model, print its summary, optionally save it as .npz.")
+    p = sub.add_parser("model", help="describe, export or learn a morphable model",
+                       description="Build or load a model, print its summary, optionally save it as .npz; with "
+                                   "--targets, learn the shape model from registered scans (rigidly aligned, "
+                                   "unobserved vertices missing) with the template's triangles, landmarks, "
+                                   "regions and albedo.")
     _add_config(p)
-    _add_model(p, "the built-in model of [model]")
+    _add_model(p, "the built-in model of [model]; with --targets: the model the targets were registered with")
     p.add_argument("--out", metavar="FILE.npz", help="write the model in the d3dmm .npz format")
+    p.add_argument("--targets", metavar="DIR", help="registration output (d3dmm register --out): learn the model "
+                                                   "from its registered templates")
+    p.add_argument("--data", metavar="DIR", help="with --targets: the registered data set (default the one the "
+                                                "registration's settings.json records)")
+    p.add_argument("--method", choices=("pca", "ppca", "bppca"), default="ppca",
+                   help="with --targets: PCA with missing values by EM, probabilistic PCA (default) or Bayesian "
+                        "PCA (ARD may keep fewer components)")
+    p.add_argument("--components", type=_int_at_least(1), default=40, metavar="K",
+                   help="with --targets: shape components (default 40; needs more than K usable scans)")
+    p.add_argument("--missing", choices=("observed", "none"), default="observed",
+                   help="with --targets: observed (default): vertices the registration filled from its prior are "
+                        "missing; none: every registered vertex counts")
     p.set_defaults(func=_cmd_model)
     return parser
 
 
 # What each command's --out is.
-OUTPUT_KINDS = {"synth": "dir", "model": "file", "register": "dir", "train": "file", "fit": "dir",
-                "crossval": "dir", "learning-curve": "dir", "evaluate": "dir"}
+OUTPUT_KINDS = {"synth": "dir", "model": "file", "register": "dir", "train": "file", "fit": "dir", "track": "dir",
+                "crossval": "dir", "learning-curve": "dir", "evaluate": "dir", "aam": "file"}
 # The commands that hold their output directory's lock (d3dmm.io.lock) while they run: their
 # --out ("out"), or the folder of train's fitter ("folder").
 LOCKED_OUTPUTS = {"synth": "out", "register": "out", "train": "folder", "crossval": "out", "learning-curve": "out",
-                  "evaluate": "out", "fit": "out"}
+                  "evaluate": "out", "fit": "out", "track": "out", "aam": "folder"}
 # 143: ended by SIGTERM (128 + 15), handled like Ctrl-C; 141: stdout closed early (128 + SIGPIPE).
 EXIT_TERMINATED, EXIT_BROKEN_PIPE = 143, 141
 

@@ -8,7 +8,8 @@ supervised-descent detector, trained on renders with tight landmark boxes, is on
 predictor, trained on 300-W photographs with dlib's own face boxes, is the other
 (``dlib``: the ``photos`` extra, with the model file from the ``face-recognition-models``
 package; that model's training data, iBUG 300-W, is licensed for non-commercial
-research only). :func:`default_landmarker` takes dlib's when installed.
+research only), and an active appearance model (``aam``: :mod:`d3dmm.aam.landmarker`, from a
+file of ``d3dmm aam``). :func:`default_landmarker` takes dlib's when installed.
 """
 
 from __future__ import annotations
@@ -72,9 +73,13 @@ def dlib_landmarker_available():
     return find_spec("dlib") is not None and find_spec("face_recognition_models") is not None
 
 
-def make_landmarker(name, own):
-    """A landmarker by name: ``ours`` (the fitter's own ``own`` detector), ``dlib``, or None
-    for :func:`default_landmarker`."""
+LANDMARKERS = ("ours", "dlib", "aam")
+
+
+def make_landmarker(name, own, aam=None):
+    """A landmarker by name: ``ours`` (the fitter's own ``own`` detector), ``dlib``, ``aam`` (an
+    active appearance model: ``aam`` is its file or a ``d3dmm.aam.model.AAM``), or None for
+    :func:`default_landmarker`."""
     if name is None:
         return default_landmarker(own)
     if name == "ours":
@@ -83,7 +88,14 @@ def make_landmarker(name, own):
         if not dlib_landmarker_available():
             raise ValueError("landmarker 'dlib' needs dlib and its model: pip install 'd3dmm[photos]'")
         return DlibLandmarker()
-    raise ValueError(f"landmarker: unknown {name!r} (known: ours, dlib)")
+    if name == "aam":
+        from d3dmm.aam.landmarker import AAMLandmarker
+
+        if aam is None:
+            raise ValueError("landmarker 'aam' needs an AAM file (--aam AAM.npz, made by d3dmm aam)")
+        return AAMLandmarker(aam) if not isinstance(aam, (str, bytes)) and hasattr(aam, "levels") else \
+            AAMLandmarker.load(aam)
+    raise ValueError(f"landmarker: unknown {name!r} (known: {', '.join(LANDMARKERS)})")
 
 
 def default_landmarker(own):
