@@ -44,7 +44,7 @@ def identity_name(index):
     return f"id{index:05d}"
 
 
-def make_sample(model, identities, data, index):
+def make_sample(model, identities, data, index, view=None):
     """Generate sample ``index`` of a data set.
 
     Parameters
@@ -53,6 +53,9 @@ def make_sample(model, identities, data, index):
     identities : IdentitySource
     data : DataConfig
     index : int
+    view : (yaw_deg, pitch_deg), optional
+        The head's yaw and pitch instead of random ones (roll 0): a view plan's (every other
+        draw of the sample is as without it).
 
     Returns
     -------
@@ -63,11 +66,15 @@ def make_sample(model, identities, data, index):
     face = identities.identity(identity_index)
     h, w = data.height, data.width
     ppm = data.pixels_per_mm * (1.0 + data.scale_jitter * rng.uniform(-1, 1))
+    angles = [rng.uniform(-data.yaw_deg, data.yaw_deg), rng.uniform(-data.pitch_deg, data.pitch_deg),
+              rng.uniform(-data.roll_deg, data.roll_deg)]
+    if view is not None:
+        angles = [float(view[0]), float(view[1]), 0.0]
     pose = WeakPerspectivePose.from_euler(
         ppm,
-        yaw=rng.uniform(-data.yaw_deg, data.yaw_deg),
-        pitch=rng.uniform(-data.pitch_deg, data.pitch_deg),
-        roll=rng.uniform(-data.roll_deg, data.roll_deg),
+        yaw=angles[0],
+        pitch=angles[1],
+        roll=angles[2],
         tx=w / 2 + rng.uniform(-0.06, 0.06) * w,
         ty=h / 2 + rng.uniform(-0.06, 0.06) * h,
         depth_offset=DEPTH_OFFSET_MM + rng.uniform(-50, 50),

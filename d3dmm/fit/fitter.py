@@ -224,9 +224,10 @@ class Fitter:
         if not faces:
             raise NoFaceError(f"no face found (face detector {getattr(self.face_detector, 'name', '?')})")
         # The fitter's own landmark detector learned tight landmark boxes: a face detector's
-        # box is corrected as learned on renders (a landmarker of its own takes it as it is).
+        # box is corrected as learned on renders (a landmarker of its own takes it as it is), as
+        # it is for any landmarker that starts from a landmark box (an AAM's).
         correction = None
-        if self.landmarker is self.detector:
+        if self.landmarker is self.detector or getattr(self.landmarker, "takes_landmark_box", False):
             correction = self.meta.box_corrections.get(getattr(self.face_detector, "name", None))
         out = []
         for face in faces[:max_faces]:
@@ -245,6 +246,32 @@ class Fitter:
     @face_detector.setter
     def face_detector(self, detector):
         self._face_detector = detector
+
+    def fit_joint(self, images, landmarks=None):
+        """Fit several images of one face: one shape for all, a pose per image
+        (:func:`d3dmm.fit.joint.cascade_joint`).
+
+        Parameters
+        ----------
+        images : sequence of (H, W) or (H, W, 3) uint8 or float in [0, 1]
+        landmarks : sequence of (68, 2) float, px, optional
+            Per image; else the landmarker's in the face detector's best face.
+
+        Returns
+        -------
+        list of FitResult
+            One per image, all with the same ``alpha``.
+        """
+        from d3dmm.fit.joint import cascade_joint
+
+        images = [check_image(image) for image in images]
+        if landmarks is None:
+            landmarks = [self._fit_faces(image, max_faces=1)[0][1].initial_landmarks for image in images]
+        else:
+            landmarks = [_on_image(check_landmarks(lm, infinite=_INFINITE_LANDMARKS), image, "landmarks")
+                         for lm, image in zip(landmarks, images)]
+        foreign = self.foreign_stages is not None and self.landmarker is not self.detector
+        return cascade_joint(self, images, landmarks, stages=self.foreign_stages if foreign else None)
 
     def fit_from(self, image, alpha, pose, landmarks=None):
         """Fit from a previous estimate (a warm start: the last frame of a video, say).

@@ -1,0 +1,258 @@
+"""Video head-pose tracking on the synthetic video (issue 25): accuracy, jitter, re-detections,
+recovery and speed of ``d3dmm track`` against fitting every frame alone.
+
+The video is ``d3dmm synth --video`` (training/video.py; seed 0, 640 x 480, 300 frames, 200 with
+``--quick``). The per-frame fit is ``Fitter.default().fit(frame)``, what ``d3dmm fit`` does with the
+default fitter (the face detector, dlib's landmarks, the contour-aware start); where its face
+detector finds no face it gives nothing. The tracker is ``d3dmm track``'s (the default fitter, its
+learned failure check, the pose filter). Angles are compared with the truth on the frames where
+the face is wholly in the picture and not covered, and where both found it (``common_frames``:
+the per-frame fit misses the turned faces, so on every trackable frame the tracker is scored apart,
+``track_mae_all_deg``).
+
+Prints one JSON line: ``track_mae_deg``, ``frame_mae_deg``, ``jitter_track_deg``,
+``jitter_frame_deg`` (each the mean over yaw, pitch and roll; jitter is the standard deviation of an
+angle's second difference over runs of consecutive found frames), ``track_fps`` (frames tracked
+without detection, on one core: thread pools limited to 1, the process pinned to one CPU; the
+detections' time apart, ``detect_ms``), ``redetections_per_100`` (on the occlusion-free part: no
+occlusion, blur or leaving within 5 frames; the first frame's detection not counted),
+``recovery_frames`` (from the first frame the face is back wholly in the picture to the first
+frame tracked on it again, landmarks within 0.1 of the face's size), the same with ``_adapt`` for
+online adaptation on, the same with ``_aam`` for ``--method aam`` (an AAM built from 40 renders of
+other identities, inverse compositional; its MAE on the frames where it and the per-frame fit found
+the face, ``frame_mae_deg_aam_frames`` the per-frame fit's there); the joint fit's ``joint_k3_rmse_mm``, ``joint_k5_rmse_mm``, ``single_rmse_mm``
+(depth RMSE of the shape under the true pose, ``ours``) and the same ``_by_method`` (``landmark_joint``
+against ``landmark``) on K-view sets of 8 identities (20 without ``--quick``); and ``bars`` (each
+issue bar, met or not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+
+def pin_one_core():
+    cpus = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpus[-1]})
+    return cpus[-1]
+
+
+def jitter(angles):
+    """Std of the second difference per angle over runs of three consecutive found frames: (3,)."""
+    d2 = angles[2:] - 2 * angles[1:-1] + angles[:-2]
+    d2 = d2[np.isfinite(d2).all(axis=1)]
+    return d2.std(axis=0) if len(d2) > 2 else np.full(3, np.nan)
+
+
+def clean_frames(truth, events, n, margin=5):
+    """(n,) bool: frames with no occlusion, blur or the face leaving within ``margin`` frames."""
+    bad = np.zeros(n, bool)
+    spans = [*events["occluded"], (events["exit"][0], events["return"][1])] + [(b, b + 1) for b in events["blurred"]]
+    for a, b in spans:
+        bad[max(a - margin, 0): min(b + margin, n)] = True
+    return ~bad & (truth["in_frame"] > 0)
+
+
+def run_tracker(tracker, images):
+    """Per frame: (angles (n, 3), statuses, landmarks (n, 68, 2), tracked seconds list, detect seconds list)."""
+    n = len(images)
+    angles, lms = np.full((n, 3), np.nan), np.full((n, 68, 2), np.nan)
+    statuses, tracked_s, detect_s = [], [], []
+    for i, image in enumerate(images):
+        t0 = time.perf_counter()
+        fit = tracker.step(i, image)
+        dt = time.perf_counter() - t0
+        (tracked_s if fit.status == "tracked" else detect_s).append(dt)
+        statuses.append(fit.status)
+        if fit.pose is not None:
+            angles[i] = fit.pose.euler
+            lms[i] = fit.landmarks
+    return angles, statuses, lms, tracked_s, detect_s
+
+
+def scores(angles, statuses, lms, tracked_s, detect_s, truth, events, usable, common, prefix=""):
+    n = len(statuses)
+    true = np.column_stack([truth["yaw_deg"], truth["pitch_deg"], truth["roll_deg"]])
+    clean = clean_frames(truth, events, n)
+    redetected = np.array([s == "redetected" for s in statuses])
+    redetected[0] = False  # the first frame must be detected
+    size = np.nanmax(np.ptp(truth["landmarks"], axis=1), axis=1)
+    dist = np.linalg.norm(lms - truth["landmarks"], axis=2)
+    seen = np.isfinite(dist).any(axis=1)
+    nme = np.full(n, np.inf)  # lost frames: no landmarks
+    nme[seen] = np.nanmean(dist[seen], axis=1) / size[seen]
+    back = events["away"][1] + int(np.argmax(truth["in_frame"][events["away"][1]:] > 0))
+    good = [i for i in range(back, n) if statuses[i] != "lost" and nme[i] < 0.1]
+    found = np.isfinite(angles[:, 0])
+    out = {
+        "track_mae_deg": float(np.abs(angles[common] - true[common]).mean()),
+        "track_mae_by_angle_deg": np.abs(angles[common] - true[common]).mean(axis=0).round(3).tolist(),
+        "track_mae_all_deg": float(np.abs(angles[usable & found] - true[usable & found]).mean()),
+        "tracked_fraction": float((usable & found).sum() / usable.sum()),
+        "jitter_track_deg": float(np.nanmean(jitter(np.where(clean[:, None], angles, np.nan)))),
+        "track_fps": float(len(tracked_s) / sum(tracked_s)),
+        "detect_ms": float(1e3 * np.mean(detect_s)) if detect_s else None,
+        "redetections_per_100": float(100 * redetected[clean].sum() / clean.sum()),
+        "recovery_frames": int(good[0] - back) if good else None,
+        "lost_frames": int(sum(s == "lost" for s in statuses)),
+    }
+    return {k + prefix: v for k, v in out.items()}
+
+
+def joint_scores(fitter, n_identities):
+    """Depth RMSE (mm) of the shape under the true pose: single-view fits against joint fits of
+    K = 3 and 5 views of one identity (training/joint_views.py's plan), scored on the same first
+    three views; ``ours`` (the cascade, Fitter.fit_joint) and the pooled landmark fit."""
+
+    from d3dmm.core.contour import contour_candidates
+    from d3dmm.fit.joint import JOINT_START_COMPONENTS, landmark_joint_fit
+    from d3dmm.training.config import DataConfig
+    from d3dmm.training.joint_views import VIEW_PLAN, shape_rmse_mm, view_sets
+
+    model = fitter.model
+    fitter = _replace_landmarker(fitter)
+    contour = contour_candidates(model)
+    data = DataConfig(seed=5, samples_per_identity=len(VIEW_PLAN), height=240, width=320, pixels_per_mm=0.9)
+    rows = {"single": [], "k3": [], "k5": [], "landmark_single": [], "landmark_k3": [], "landmark_k5": []}
+
+    def landmark_alpha(lms):
+        return landmark_joint_fit(model, lms, fitter.start.sigma_mm, JOINT_START_COMPONENTS, contour=contour)[0]
+
+    for views in view_sets(model, n_identities, len(VIEW_PLAN), data=data):
+        images, lms = [v.image for v in views], [v.landmarks.astype(float) for v in views]
+        scored = views[:3]
+        rows["single"].append(np.mean([shape_rmse_mm(model, fitter.fit(im, landmarks=lm).alpha, v)
+                                       for im, lm, v in zip(images, lms, scored)]))
+        rows["landmark_single"].append(np.mean([shape_rmse_mm(model, landmark_alpha([lm]), v)
+                                                for lm, v in zip(lms, scored)]))
+        for k in (3, 5):
+            shared = fitter.fit_joint(images[:k], landmarks=lms[:k])[0].alpha
+            rows[f"k{k}"].append(np.mean([shape_rmse_mm(model, shared, v) for v in scored]))
+            shared = landmark_alpha(lms[:k])
+            rows[f"landmark_k{k}"].append(np.mean([shape_rmse_mm(model, shared, v) for v in scored]))
+    m = {k: float(np.mean(v)) for k, v in rows.items()}
+    return {"joint_identities": n_identities, "joint_k3_rmse_mm": m["k3"], "joint_k5_rmse_mm": m["k5"],
+            "single_rmse_mm": m["single"],
+            "joint_k3_rmse_mm_by_method": {"ours_joint": m["k3"], "landmark_joint": m["landmark_k3"]},
+            "joint_k5_rmse_mm_by_method": {"ours_joint": m["k5"], "landmark_joint": m["landmark_k5"]},
+            "single_rmse_mm_by_method": {"ours": m["single"], "landmark": m["landmark_single"]}}
+
+
+def build_test_aam(model, progress=False):
+    """An AAM (issue 23's, inverse compositional) from 40 renders of 20 other identities at the
+    video's face size (training.aam.build)."""
+    from d3dmm.training.aam.build import build_aam
+    from d3dmm.training.aam.data import load_aam_images
+    from d3dmm.training.config import AAMConfig, Config
+    from d3dmm.training.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        c = Config()
+        c.data.identities, c.data.samples_per_identity, c.data.seed, c.data.pixels_per_mm = 20, 2, 31, 1.5
+        synthesize(c, Path(tmp) / "ds", model=model, progress=progress)
+        images, shapes, identities = load_aam_images(Path(tmp) / "ds")
+        return build_aam(images, shapes, identities, AAMConfig(cootes=False, fitter="icia"))
+
+
+def _replace_landmarker(fitter):
+    """The fitter with its own landmark detector as landmarker: every cascade stage runs (the
+    renders' landmarks are given, as the fitter's own detector's would be)."""
+    import copy
+
+    out = copy.copy(fitter)
+    out.landmarker = fitter.detector
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="200 frames (about 5 minutes)")
+    parser.add_argument("--video", metavar="DIR", help="the synthetic video directory (made there if missing)")
+    args = parser.parse_args()
+    n_frames = 200 if args.quick else 300
+    cpu = pin_one_core()
+    import cv2
+
+    from d3dmm.fit.fitter import Fitter
+    from d3dmm.io.builtin import builtin_model
+    from d3dmm.track.tracker import Tracker
+    from d3dmm.training.default_fitter import default_fitter_path
+    from d3dmm.training.track_check import default_check
+    from d3dmm.training.video import read_truth, synthesize_video
+
+    with tempfile.TemporaryDirectory() as tmp, threadpool_limits(1):
+        video = Path(args.video) if args.video else Path(tmp) / "video"
+        t0 = time.perf_counter()
+        manifest = synthesize_video(video, builtin_model(), n_frames=n_frames, seed=0, progress=False)
+        synth_s = time.perf_counter() - t0
+        truth = read_truth(video)
+        events = manifest["events"]
+        images = [np.ascontiguousarray(cv2.imread(str(video / "frames" / f"{i:06d}.png"))[..., ::-1])
+                  for i in range(n_frames)]
+        fitter = Fitter.default(progress=False)
+        check = default_check(default_fitter_path(), fitter, progress=False)
+
+        # Every frame alone, as d3dmm fit does.
+        frame_angles = np.full((n_frames, 3), np.nan)
+        t0 = time.perf_counter()
+        for i, image in enumerate(images):
+            try:
+                frame_angles[i] = fitter.fit(image).pose.euler
+            except ValueError:  # NoFaceError: the face detector found none
+                pass
+        frame_s = time.perf_counter() - t0
+
+        true = np.column_stack([truth["yaw_deg"], truth["pitch_deg"], truth["roll_deg"]])
+        usable = (truth["in_frame"] > 0) & (truth["occluded"] == 0)
+        out = {"frames": n_frames, "cpu": cpu, "synth_s": round(synth_s, 1), "frame_fit_s": round(frame_s, 1)}
+        runs = {}
+        for prefix, adapt in (("", False), ("_adapt", True)):
+            runs[prefix] = run_tracker(Tracker(fitter, check=check, adapt=adapt), images)
+        found_all = usable & np.isfinite(frame_angles[:, 0])
+        for r in runs.values():
+            found_all &= np.isfinite(r[0][:, 0])
+        for prefix, r in runs.items():
+            out.update(scores(*r, truth, events, usable, found_all, prefix))
+        clean = clean_frames(truth, events, n_frames)
+        out.update({
+            "frame_mae_deg": float(np.abs(frame_angles[found_all] - true[found_all]).mean()),
+            "frame_mae_by_angle_deg": np.abs(frame_angles[found_all] - true[found_all]).mean(axis=0).round(3).tolist(),
+            "frame_found_fraction": float((usable & np.isfinite(frame_angles[:, 0])).sum() / usable.sum()),
+            "jitter_frame_deg": float(np.nanmean(jitter(np.where(clean[:, None], frame_angles, np.nan)))),
+            "common_frames": int(found_all.sum()),
+        })
+        from d3dmm.track.aam_path import AAMTracker
+
+        t0 = time.perf_counter()
+        aam_run = run_tracker(AAMTracker(fitter, build_test_aam(fitter.model)), images)
+        out.update(scores(*aam_run, truth, events, usable, found_all & np.isfinite(aam_run[0][:, 0]), "_aam"))
+        out["frame_mae_deg_aam_frames"] = float(np.abs(frame_angles[found_all & np.isfinite(aam_run[0][:, 0])]
+                                                       - true[found_all & np.isfinite(aam_run[0][:, 0])]).mean())
+        out["aam_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        out.update(joint_scores(fitter, 8 if args.quick else 20))
+        out["joint_s"] = round(time.perf_counter() - t0, 1)
+    out["bars"] = {
+        "track_mae_le_0.7_frame": out["track_mae_deg"] <= 0.7 * out["frame_mae_deg"],
+        "redetections_le_2_per_100": out["redetections_per_100"] <= 2,
+        "recovery_le_5_frames": out["recovery_frames"] is not None and out["recovery_frames"] <= 5,
+        "jitter_le_0.5_frame": out["jitter_track_deg"] <= 0.5 * out["jitter_frame_deg"],
+        "fps_ge_200": out["track_fps"] >= 200,
+        "joint_k3_le_0.8_single": out["joint_k3_rmse_mm"] <= 0.8 * out["single_rmse_mm"],
+        "joint_k5_le_k3": out["joint_k5_rmse_mm"] <= out["joint_k3_rmse_mm"],
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
