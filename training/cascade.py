@@ -14,6 +14,7 @@ from d3dmm.optim.descent import learn
 from .photometric import augment
 from .regressors import make_learner
 from .ridge import group_split
+from .streaming import StreamedRows
 
 
 class CascadeTrainer:
@@ -56,11 +57,18 @@ class CascadeTrainer:
         (:func:`d3dmm.training.photometric.augment`, seeded per sample).
     n_jobs : int or None
         Threads that bin the training images' gradients (None: one per CPU the process may run on).
+    stream_above : int or None
+        Stream the training rows (:class:`d3dmm.training.streaming.StreamedRows`: no image's
+        gradients held, memory bounded whatever the number of samples) above this many
+        samples; 0: always; None: never.
+    scratch_dir : str or Path or None
+        Where streaming keeps its memory-mapped state (None: the system's temporary directory).
     """
 
     def __init__(self, n_stages=5, n_shape=20, lambdas=(10.0, 100.0, 1e3, 1e4, 1e5), min_improvement=0.01,
                  held_out_fraction=0.2, seed=0, size=128, canonical_scale=0.6, cell_px=6, n_cells=4,
-                 features="hog", updater="ridge", per_parameter=True, photometric=False, n_jobs=None, progress=False):
+                 features="hog", updater="ridge", per_parameter=True, photometric=False, n_jobs=None, progress=False,
+                 stream_above=2000, scratch_dir=None):
         self.n_stages = n_stages
         self.n_shape = n_shape
         self.lambdas = lambdas
@@ -77,6 +85,8 @@ class CascadeTrainer:
         self.photometric = photometric
         self.n_jobs = n_jobs
         self.progress = progress
+        self.stream_above = stream_above
+        self.scratch_dir = scratch_dir
 
     def fit(self, model, grays, starts, targets, initial_landmarks, groups):
         """Train.
@@ -99,7 +109,8 @@ class CascadeTrainer:
         self
             With ``cascade_``, ``stage_errors_`` (the start first: mean squared parameter
             error, each parameter divided by its spread at the start, on training and
-            held-out identities, and per parameter on held-out ones) and ``lambdas_``.
+            held-out identities, and per parameter on held-out ones), ``lambdas_`` and
+            ``streamed_`` (whether the rows were streamed).
         """
         learner = make_learner(self.updater, lambdas=self.lambdas, per_parameter=self.per_parameter,
                                tolerance=self.min_improvement, seed=self.seed, dtype=np.float32)
@@ -108,18 +119,14 @@ class CascadeTrainer:
         cascade = Cascade(k, model.defined_landmarks, [], self.size, self.canonical_scale,
                           make_features(self.features, "[cascade] features", cell_px=self.cell_px, n_cells=self.n_cells))
         constants = cascade.prepare(model)
-        # A sample's canonical image is the same at every stage: bin its gradients once
-        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
         frames = [cascade.frame(p0) for _, p0 in starts]
-        # Threads: OpenCV and numpy release the GIL for most of this.
+
         def source(i):
             canonical = frames[i].warp(grays[i])
             if self.photometric:
                 canonical = augment(canonical, np.random.default_rng([self.seed, i]))
             return cascade.feature_image(canonical, compact=True)
 
-        with ThreadPoolExecutor(self.n_jobs or len(os.sched_getaffinity(0))) as pool:
-            sources = list(pool.map(source, range(len(grays))))
         lms, current, goal = [], [], []
         for frame, (a0, p0), (a1, p1), lm in zip(frames, starts, targets, initial_landmarks):
             lms.append(frame.to_canonical(np.asarray(lm)[cascade.landmarks]))
@@ -127,6 +134,23 @@ class CascadeTrainer:
             goal.append(np.concatenate([_pad(a1, k), to_canonical_pose(p1, frame).vector]))
         current, goal = np.array(current), np.array(goal)
         train, held = group_split(groups, self.held_out_fraction, rng)
+        threads = self.n_jobs or len(os.sched_getaffinity(0))  # OpenCV and numpy release the GIL for most of this
+        self.streamed_ = self.stream_above is not None and len(grays) > self.stream_above
+        if self.streamed_:
+            d = len(cascade.landmarks) * (cascade.features.dim + 2)  # as Cascade.sample's
+            rows = StreamedRows(source, lambda f, p, i: cascade.sample(f, constants, p, lms[i]), goal, train, held,
+                                d, [f"identity {g!r}" for g in groups], self.scratch_dir, n_jobs=threads,
+                                progress=self.progress)
+            with rows:
+                cascade.stages, self.stage_errors_, self.lambdas_ = learn_stages(
+                    rows, current, goal, train, held, learner, self.n_stages, self.min_improvement,
+                    self.per_parameter, self.progress)
+            self.cascade_ = cascade
+            return self
+        # A sample's canonical image is the same at every stage: bin its gradients once
+        # (single-precision integrals, 0.6 MB a sample: about 4 GB for 6500 samples).
+        with ThreadPoolExecutor(threads) as pool:
+            sources = list(pool.map(source, range(len(grays))))
 
         def features(current):
             return np.array([cascade.sample(f, constants, p, lm) for f, p, lm in zip(sources, current, lms)],
@@ -146,7 +170,8 @@ def learn_stages(features, current, goal, train, held, learner, n_stages, min_im
     Parameters
     ----------
     features : callable
-        ``features(current (n, p)) -> (n, d)``: the features at the current estimates.
+        ``features(current (n, p)) -> (n, d)``: the features at the current estimates (or
+        their moments, streamed: :class:`d3dmm.training.streaming.StreamedRows`).
     current, goal : (n, p) float
         Start and target parameters per sample.
     train, held : (n,) bool

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from d3dmm.optim import ridge
+from d3dmm.optim.descent import Streamed
 from d3dmm.optim.ridge import fit as ridge_fit  # noqa: F401  (the name callers use)
 
 
@@ -89,8 +90,9 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
 
     Parameters
     ----------
-    x : (n, d) float
-        Used in single precision.
+    x : (n, d) float, or d3dmm.optim.descent.Streamed
+        Used in single precision; or the rows' moments (``y``, ``train`` and ``held_out``
+        are then in them already), solved in the primal on every training row.
     y : (n, m) float
     train, held_out : (n,) bool
     lambdas : sequence of float
@@ -114,13 +116,18 @@ def fit_stage(x, y, train, held_out, lambdas, scale, max_select=2000, seed=0, pe
     errors : list of float
         Held-out error per lambda (of the fit on the selection rows), averaged over columns.
     """
+    lambdas = list(lambdas)
+    if isinstance(x, Streamed):  # rows too many to hold: their moments (the primal, every row)
+        errors, fit = _sweep_and_fit_moments(x.train, x.held, lambdas, scale)
+        lam = choose_lambdas(errors, lambdas, per_target, tolerance)
+        w, b = fit(lam if per_target else lam[0])
+        return w, b, (lam if per_target else float(lam[0])), errors.mean(axis=1).tolist()
     x = np.asarray(x, dtype=np.float32)
     y = np.asarray(y, dtype=np.float64)
     tr, ho = np.flatnonzero(train), np.flatnonzero(held_out)
     select = None
     if x.shape[1] > len(tr) > max_select:
         select = np.sort(np.random.default_rng(seed).choice(len(tr), max_select, replace=False))
-    lambdas = list(lambdas)
     errors, fit = _sweep_and_fit(x, y, tr, ho, lambdas, scale, select)
     lam = choose_lambdas(errors, lambdas, per_target, tolerance)
     w, b = fit(lam if per_target else lam[0])
@@ -169,5 +176,38 @@ def _sweep_and_fit(x, y, tr, ho, lambdas, scale, select=None):
     def fit(lam):
         w = ridge.dual_weights(xt, ridge.solve(gram, y[tr] - my, lam))
         return w, my - mx.astype(np.float64) @ w
+
+    return errors, fit
+
+
+def _sweep_and_fit_moments(train, held, lambdas, scale):
+    """:func:`_sweep_and_fit` from moments: the primal system of the training rows, each
+    lambda scored on the held-out rows' moments (the same mean squared scaled residual).
+
+    Parameters
+    ----------
+    train, held : d3dmm.optim.ridge.Moments
+    lambdas : list of float
+    scale : (m,) float
+
+    Returns
+    -------
+    errors : (n_lambdas, m) float
+    fit : callable
+        ``fit(lam) -> (w (d, m), b (m,))``; a column's weights are its lambda's solution
+        of the sweep (a column's solve does not depend on the others'), so no new factorisation.
+    """
+    mx, my, gram, rhs = train.centred()
+    solutions = [ridge.solve(gram, rhs, lam) for lam in lambdas]
+    scale = np.asarray(scale, dtype=float)
+    errors = np.array([held.residuals(w, my - mx @ w) / scale**2 for w in solutions])
+
+    def fit(lam):
+        lam = np.broadcast_to(np.asarray(lam, dtype=float), (rhs.shape[1],))
+        w = np.empty(rhs.shape)
+        for value, solution in zip(lambdas, solutions):
+            cols = lam == value
+            w[:, cols] = solution[:, cols]
+        return w, my - mx @ w
 
     return errors, fit

@@ -205,7 +205,7 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
     t2 = time.perf_counter()
     trainer = CascadeTrainer(c.stages, k, tuple(c.lambdas), c.min_improvement, c.held_out_fraction, c.seed,
                              features=c.features, updater=c.updater, per_parameter=c.per_parameter,
-                             photometric=c.photometric, progress=progress)
+                             photometric=c.photometric, progress=progress, stream_above=c.stream_above)
     trainer.fit(
         model,
         [samples[i].image for i, _, _ in starts],

@@ -72,7 +72,9 @@ def learn(features, current, goal, train, held, learner, n_stages, min_improveme
     Parameters
     ----------
     features : callable
-        ``features(current (n, p)) -> (n, d)``: the features at the current estimates.
+        ``features(current (n, p)) -> (n, d)``: the features at the current estimates; or,
+        for rows too many to hold, a :class:`Streamed` (their moments, and a pass that
+        predicts), which the learner must take (``d3dmm.training.regressors`` do).
     current, goal : (n, p) float
         Start and target parameters per sample.
     train, held : (n,) bool
@@ -117,7 +119,8 @@ def learn(features, current, goal, train, held, learner, n_stages, min_improveme
         x = features(current)
         reused = learner.reuses and bool(stages)
         stage, lam = learner.learn(x, goal - current, train, held, scale, stages)
-        updated = step(current, stage, x)
+        update = _update(stage, x).reshape(np.shape(current))
+        updated = current + update  # as step()
         # A reused regressor stays as it was.
         column_wise = per_parameter and not reused and min_improvement is not None
         if column_wise:
@@ -128,7 +131,8 @@ def learn(features, current, goal, train, held, learner, n_stages, min_improveme
             if not keep.any():
                 break
             stage = stage.masked(keep)
-            updated = step(current, stage, x)
+            # The masked stage's update: its own columns' unchanged, the others' 0 (no second pass).
+            updated = current + np.where(keep, update, 0.0)
         stage_errors = _errors(updated, goal, scale, train, held)
         if (not column_wise and min_improvement is not None
                 and stage_errors["held_out"] > (1 - min_improvement) * errors[-1]["held_out"]):
@@ -139,6 +143,34 @@ def learn(features, current, goal, train, held, learner, n_stages, min_improveme
         errors.append(stage_errors)
         chosen.append(np.asarray(lam).tolist())
     return stages, errors, chosen, history
+
+
+class Streamed:
+    """A stage's features that are not held: their moments, and a pass that applies a stage.
+
+    What :func:`learn` needs of the features, when ``features(current)`` cannot return the
+    ``(n, d)`` matrix: the ridge moments of the training and the held-out rows
+    (:class:`d3dmm.optim.ridge.Moments`: the learner chooses lambda and fits from them) and
+    each row's update under a chosen stage (one more pass over the rows).
+
+    Parameters
+    ----------
+    train, held : d3dmm.optim.ridge.Moments
+        Of the features ``(d,)`` and the targets ``goal - current`` ``(p,)``, per row set.
+    predict : callable
+        ``predict(stage) -> (n, p)``: every row's update, ``stage.predict`` of its features.
+    """
+
+    def __init__(self, train, held, predict):
+        self.train, self.held, self._predict = train, held, predict
+
+    def predict(self, stage):
+        return self._predict(stage)
+
+
+def _update(stage, x):
+    """Each row's update by ``stage`` from its features: held, or streamed in a pass."""
+    return x.predict(stage) if isinstance(x, Streamed) else stage.predict(x)
 
 
 def _column_errors(current, goal, scale, rows):

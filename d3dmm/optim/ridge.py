@@ -12,7 +12,7 @@ target column, as scikit-learn's ``_solve_cholesky_kernel`` does.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import blas, cho_factor, cho_solve
 
 CHUNK = 4096  # rows per block of the primal accumulation
 
@@ -176,3 +176,96 @@ def sweep(gram, rhs, predict, y_held, lambdas, scale):
         residual = (y_held - predict(solve(gram, rhs, lam))) / scale
         errors.append(np.mean(residual**2, axis=0))
     return np.array(errors)
+
+
+class Moments:
+    """A set of rows' sufficient statistics for ridge, accumulated chunk by chunk in double.
+
+    Rows are added in chunks (:meth:`add`), so ``X`` is never held: memory is ``d x d``
+    whatever the number of rows. The sums are of the rows minus a shift (the first chunk's
+    mean), which keeps them small, so centring them afterwards (:meth:`centred`) loses no
+    digits as ``X^T X - n mx mx^T`` would. :func:`solve` then solves the centred system as
+    :func:`fit`'s primal does; :meth:`residuals` scores any linear fit on these rows from
+    the moments alone (``|Y - X W - b|^2`` per column, from the traces' diagonals).
+
+    Parameters
+    ----------
+    d, m : int
+        Features and targets per row.
+    """
+
+    def __init__(self, d, m):
+        self.n = 0
+        self.shift_x = self.shift_y = None
+        self.sx, self.sy = np.zeros(d), np.zeros(m)
+        # Fortran order: BLAS adds each chunk's product into it in place (no d x d temporary).
+        self.sxx, self.sxy, self.syy = np.zeros((d, d), order="F"), np.zeros((d, m)), np.zeros((m, m))
+        self._centred = False
+
+    def add(self, x, y):
+        """Add rows: ``x`` (c, d) float (products in double), ``y`` (c, m) float."""
+        if self._centred:
+            raise RuntimeError("ridge moments: rows added after centring")
+        x, y = np.asarray(x), np.asarray(y, dtype=np.float64)
+        if not len(x):
+            return
+        if self.shift_x is None:
+            self.shift_x, self.shift_y = x.mean(axis=0, dtype=np.float64), y.mean(axis=0)
+        xs, ys = x.astype(np.float64) - self.shift_x, y - self.shift_y
+        self.n += len(x)
+        self.sx += xs.sum(axis=0)
+        self.sy += ys.sum(axis=0)
+        out = blas.dsyrk(1.0, xs.T, beta=1.0, c=self.sxx, overwrite_c=True)  # upper triangle only
+        if out is not self.sxx and not np.shares_memory(out, self.sxx):
+            self.sxx = out
+        self.sxy += xs.T @ ys
+        self.syy += ys.T @ ys
+
+    def centred(self):
+        """The centred system, in place of the sums (done once; the sums are gone after).
+
+        Returns
+        -------
+        mx : (d,) float64
+        my : (m,) float64
+            The column means.
+        gram : (d, d) float64
+            ``Xc^T Xc``.
+        rhs : (d, m) float64
+            ``Xc^T Yc``.
+        """
+        if not self._centred:
+            if self.n == 0:
+                raise ValueError("ridge moments: no rows")
+            dx, dy = self.sx / self.n, self.sy / self.n
+            # In blocks: no second d x d array. The lower triangle from the upper first, then the centring.
+            for start in range(0, len(dx), CHUNK):
+                stop = start + CHUNK
+                self.sxx[start:stop, :start] = self.sxx[:start, start:stop].T
+                block = self.sxx[start:stop, start:stop]
+                block[:] = np.triu(block) + np.triu(block, 1).T
+            for start in range(0, len(dx), CHUNK):
+                self.sxx[start : start + CHUNK] -= np.outer(self.sx[start : start + CHUNK], dx)
+            self.sxy -= np.outer(self.sx, dy)
+            self.syy -= np.outer(self.sy, dy)
+            self.mx, self.my = self.shift_x + dx, self.shift_y + dy
+            self._centred = True
+        return self.mx, self.my, self.sxx, self.sxy
+
+    def residuals(self, w, b):
+        """Per column, the rows' mean squared residual of ``y ~ x @ w + b``.
+
+        Parameters
+        ----------
+        w : (d, m) float
+        b : (m,) float
+
+        Returns
+        -------
+        (m,) float64
+            ``(|Yc|^2 - 2 w^T Xc^T Yc + w^T Xc^T Xc w) / n + (my - mx w - b)^2`` per column.
+        """
+        mx, my, gram, rhs = self.centred()
+        w = np.asarray(w, dtype=np.float64)
+        spread = np.diag(self.syy) - 2 * np.einsum("dm,dm->m", w, rhs) + np.einsum("dm,dm->m", w, gram @ w)
+        return np.maximum(spread, 0.0) / self.n + (my - mx @ w - np.asarray(b, dtype=np.float64)) ** 2
