@@ -42,13 +42,14 @@ demo: $(STAMP)
 	$(D3DMM) synth --config configs/quick.toml --out demo_out/test --identities 3 --samples-per-identity 1 --seed 1
 	$(D3DMM) fit demo_out/test/samples/*.npz --fitter demo_out/fitter.npz --out demo_out/fits
 
-# Two workers: the machine's two cores (the cases are independent, each with its own cache).
+# Two workers, one thread each: the machine's two cores (the cases are independent, each with its
+# own cache; a file's cases stay on one worker, so its fixtures are built once).
 test: $(TEST_STAMP)
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 2 --dist loadfile
 
 # Every case, the slow ones too (`make test` leaves out those marked slow).
 test-all: $(TEST_STAMP)
-	$(PY) -m pytest -n 2 -m ""
+	$(PY) -m pytest -n 2 --dist loadfile -m ""
 
 # The benchmarks' quick modes; the evaluation extra brings eos-py, timed beside our fitter.
 bench: $(BENCH_STAMP)

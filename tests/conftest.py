@@ -18,6 +18,25 @@ def _private_cache(tmp_path_factory):
         os.environ["D3DMM_CACHE_DIR"] = old
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread_per_worker():
+    # Under pytest-xdist each worker takes one core: thread pools that spread over every core
+    # would make the workers contend for them (slower than one process).
+    import os
+
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    from d3dmm.render.renderer import set_raycast_threads
+
+    previous = set_raycast_threads(1)
+    with threadpool_limits(limits=1):
+        yield
+    set_raycast_threads(previous)
+
+
 @pytest.fixture(scope="session")
 def small_model():
     """A coarse built-in model (fast to build) for tests that need any model."""
