@@ -226,15 +226,21 @@ class Fitter:
         # The fitter's own landmark detector learned tight landmark boxes: a face detector's
         # box is corrected as learned on renders (a landmarker of its own takes it as it is), as
         # it is for any landmarker that starts from a landmark box (an AAM's).
-        correction = None
-        if self.landmarker is self.detector or getattr(self.landmarker, "takes_landmark_box", False):
-            correction = self.meta.box_corrections.get(getattr(self.face_detector, "name", None))
+        corrected = self.landmarker is self.detector or getattr(self.landmarker, "takes_landmark_box", False)
         out = []
         for face in faces[:max_faces]:
-            box = face.box if correction is None else corrected_box(face.box, correction.as_dict())
+            box = self.landmark_box(face.box) if corrected else face.box
             landmarks = _detect(self.landmarker, image, box)
             out.append((face, self._run(image, *self.initial_estimate(landmarks), landmarks, started=True)))
         return out
+
+    def landmark_box(self, box, face_detector=None):
+        """A face detector's ``box`` (x0, y0, x1, y1) as the landmark box the fitter's own landmark
+        detector starts from: the correction learned for that detector (``face_detector``, default
+        the fitter's) on renders, or the box as it is where none was learned."""
+        detector = self.face_detector if face_detector is None else face_detector
+        correction = self.meta.box_corrections.get(getattr(detector, "name", None))
+        return box if correction is None else corrected_box(box, correction.as_dict())
 
     @property
     def face_detector(self):

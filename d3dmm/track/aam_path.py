@@ -17,7 +17,6 @@ from collections import deque
 
 import numpy as np
 
-from d3dmm.fit.face_detector import corrected_box
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.track.smoothing import PoseFilter
 from d3dmm.track.tracker import FrameFit, redetector
@@ -108,8 +107,7 @@ class AAMTracker:
             faces = []
         if not faces:
             return FrameFit(index, "lost")
-        correction = f.meta.box_corrections.get(getattr(self.face_detector, "name", None))
-        box = faces[0].box if correction is None else corrected_box(faces[0].box, correction.as_dict())
+        box = f.landmark_box(faces[0].box, self.face_detector)
         start = f.detector.detect(image, box)
         if not np.all(np.isfinite(start)):
             start = self.aam.start_in_box(box)

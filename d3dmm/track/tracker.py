@@ -27,7 +27,6 @@ import numpy as np
 from d3dmm.core.landmarks import JAW
 from d3dmm.fit.canonical import box_frame, landmark_box
 from d3dmm.fit.cascade import to_canonical_pose
-from d3dmm.fit.face_detector import corrected_box
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.optim import descent
 from d3dmm.track.identity import RunningIdentity
@@ -209,8 +208,7 @@ class Tracker:
             faces = []
         if not faces:
             return FrameFit(index, "lost")
-        correction = f.meta.box_corrections.get(getattr(self.face_detector, "name", None))
-        box = faces[0].box if correction is None else corrected_box(faces[0].box, correction.as_dict())
+        box = f.landmark_box(faces[0].box, self.face_detector)
         d = self.detector
         frame, history = d.run(image, box)
         steps = [float(np.sqrt(np.mean(np.sum((b - a) ** 2, axis=1)))) / d.size for a, b in zip(history, history[1:])]
