@@ -116,6 +116,8 @@ def test_learning_curve_trains_on_the_first_n_identities_and_resumes(tmp_path):
     points = learning_curve(config, out, [6, 3], test_identities=4, progress=False)
     assert [p["identities"] for p in points] == [3, 6]
     assert all(p["test_samples"] == 4 for p in points)
+    # Time and peak memory per size (the peak: the process's, at least the loaded model's).
+    assert all(p["seconds"] > 0 and p["peak_mb"] > 50 for p in points)
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # 6 training + 4 test identities, one sample each.
     assert len(json.loads((out / "data" / "manifest.json").read_text())["samples"]) == 10

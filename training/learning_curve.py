@@ -9,6 +9,8 @@ it finishes, so a long run resumes with the sizes still missing (``d3dmm learnin
 from __future__ import annotations
 
 import copy
+import resource
+import time
 from pathlib import Path
 
 import numpy as np
@@ -123,12 +125,17 @@ def _run_size(model, files, targets, pool, test, n, config, out, own_process):
     fold_of = np.full(len(files), UNUSED)
     fold_of[pool[:n]] = TRAIN_FOLD
     fold_of[test] = TEST_FOLD
+    start = time.perf_counter()
     with worker_task(own_process):
         record = run_fold(model, files, targets, fold_of, TEST_FOLD, config, config.evaluation.seed, methods=classes)
     rows = record["samples"]
     write_json(_point_path(out, n), {"identities": n, "summary": summarise(rows, config.evaluation.bootstrap,
                                                                           config.evaluation.seed, record["methods"]),
-                                     "test_samples": len(rows), "cascade_stage_errors": record["cascade_stage_errors"]})
+                                     "test_samples": len(rows), "cascade_stage_errors": record["cascade_stage_errors"],
+                                     # Training and scoring this size; the peak is the process's so far
+                                     # (one size a process on a cluster, every size so far in a local run).
+                                     "seconds": round(time.perf_counter() - start, 1),
+                                     "peak_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)})
     return n
 
 
