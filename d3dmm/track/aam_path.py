@@ -19,7 +19,7 @@ import numpy as np
 
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.track.smoothing import PoseFilter
-from d3dmm.track.tracker import FrameFit, redetector
+from d3dmm.track.tracker import FrameFit, detected_box, redetector
 
 ERROR_TIMES = 3.0
 ERROR_WINDOW = 30
@@ -101,13 +101,9 @@ class AAMTracker:
 
     def _redetect(self, index, image):
         f = self.fitter
-        try:
-            faces = self.face_detector.detect(image)
-        except ValueError:
-            faces = []
-        if not faces:
+        box = detected_box(f, self.face_detector, image)
+        if box is None:
             return FrameFit(index, "lost")
-        box = f.landmark_box(faces[0].box, self.face_detector)
         start = f.detector.detect(image, box)
         if not np.all(np.isfinite(start)):
             start = self.aam.start_in_box(box)

@@ -67,6 +67,15 @@ class FrameFit:
     settled: bool = False
 
 
+def detected_box(fitter, face_detector, image):
+    """The best face's box from ``face_detector`` as ``fitter``'s landmark box (None: no face)."""
+    try:
+        faces = face_detector.detect(image)
+    except ValueError:  # an image the detector refuses (a blank frame): no face in it
+        faces = []
+    return fitter.landmark_box(faces[0].box, face_detector) if faces else None
+
+
 def redetector(fitter):
     """The face detector that re-detects: dlib's HOG detector with its threshold at
     ``REDETECT_THRESHOLD`` and no CNN confirmation, the tracker's own failure check judging the
@@ -201,14 +210,9 @@ class Tracker:
 
     def _redetect(self, index, image):
         """A fresh start from the face detector's best face (``lost`` when it finds none or the fit fails)."""
-        f = self.fitter
-        try:
-            faces = self.face_detector.detect(image)
-        except ValueError:
-            faces = []
-        if not faces:
+        box = detected_box(self.fitter, self.face_detector, image)
+        if box is None:
             return FrameFit(index, "lost")
-        box = f.landmark_box(faces[0].box, self.face_detector)
         d = self.detector
         frame, history = d.run(image, box)
         steps = [float(np.sqrt(np.mean(np.sum((b - a) ** 2, axis=1)))) / d.size for a, b in zip(history, history[1:])]
