@@ -27,8 +27,19 @@ class Face:
     score: float
 
 
-class HaarFaceDetector:
-    """OpenCV's bundled frontal-face Haar cascade; the largest box is taken as the best.
+class FaceDetector:
+    """What every face detector shares: :meth:`detect` checks the image, then runs the detector's
+    own ``detect_checked`` (which the fit's entry points call on an image they checked already)."""
+
+    def detect(self, image):
+        """The faces in ``image`` (grey or RGB), best first (:class:`Face` list; each detector's
+        ``detect_checked`` says what its score is)."""
+        return self.detect_checked(check_image(image))
+
+
+class HaarFaceDetector(FaceDetector):
+    """OpenCV's bundled frontal-face Haar cascade; the largest box is taken as the best
+    (its score: the box area in px^2).
 
     Parameters
     ----------
@@ -45,15 +56,6 @@ class HaarFaceDetector:
         self.min_neighbors = min_neighbors
         self.min_face = None if min_face is None else check_min_face(min_face)
         self._cascade = None
-
-    def detect(self, image):
-        """The faces in ``image`` (grey or RGB), largest first; the score is the box area in px^2.
-
-        Returns
-        -------
-        list of Face
-        """
-        return self.detect_checked(check_image(image))
 
     def detect_checked(self, image):
         """:meth:`detect` of an image already through :func:`~d3dmm.fit.canonical.check_image`."""
@@ -103,7 +105,7 @@ CNN_MARGIN = 0.3
 CNN_FACE_PX = 85
 
 
-class DlibFaceDetector:
+class DlibFaceDetector(FaceDetector):
     """dlib's HOG + linear SVM frontal face detector (the ``dlib-bin`` wheel, ``photos`` extra).
 
     The photo is searched twice (:meth:`scales`). First at its size, shrunk to at most
@@ -166,15 +168,6 @@ class DlibFaceDetector:
         second = detection_scale(height, width, self.min_face, DLIB_WINDOW_PX)
         return [first] if second <= 1.1 * first else [first, second]
 
-    def detect(self, image):
-        """The faces in ``image`` (grey or RGB), highest score first.
-
-        Returns
-        -------
-        list of Face
-        """
-        return self.detect_checked(check_image(image))
-
     def detect_checked(self, image):
         """:meth:`detect` of an image already through :func:`~d3dmm.fit.canonical.check_image`."""
         pixels = dlib_pixels(image)
@@ -206,7 +199,7 @@ class DlibFaceDetector:
         return bool(self._cnn.run(resized(crop, CNN_FACE_PX / (x1 - x0))))
 
 
-class DlibCnnFaceDetector:
+class DlibCnnFaceDetector(FaceDetector):
     """dlib's CNN face detector (max-margin object detection, ``mmod_human_face_detector.dat``
     from ``face-recognition-models``): more poses than the HOG detector, far slower on a CPU.
 
@@ -234,15 +227,6 @@ class DlibCnnFaceDetector:
     def scale(self, height, width):
         """The factor the photo is resized by before detection (see :meth:`DlibFaceDetector.scale`)."""
         return detection_scale(height, width, self.min_face, self.WINDOW_PX)
-
-    def detect(self, image):
-        """The faces in ``image`` (grey or RGB), highest score first.
-
-        Returns
-        -------
-        list of Face
-        """
-        return self.detect_checked(check_image(image))
 
     def detect_checked(self, image):
         """:meth:`detect` of an image already through :func:`~d3dmm.fit.canonical.check_image`."""

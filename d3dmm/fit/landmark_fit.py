@@ -125,7 +125,8 @@ _MAX_PLANS = 64  # per model: landmark sets differ only where points are missing
 def _plan(model, use, k, contour):
     """The cached :class:`_Plan` of ``model`` for the landmarks ``use`` (iBUG), ``k`` components."""
     if contour is not None:
-        contour = {i: np.asarray(c) for i, c in contour.items() if i in set(use.tolist())}
+        used = set(use.tolist())
+        contour = {i: np.asarray(c) for i, c in contour.items() if i in used}
     key = (use.tobytes(), k, None if contour is None else tuple((i, c.tobytes()) for i, c in sorted(contour.items())))
     plans = _PLANS.setdefault(model, {})
     if key in plans:
