@@ -184,6 +184,24 @@ def test_pictures_show_the_shaded_mesh_cropped_and_numbered(small_model):
     assert yellow[:, :320].any() and yellow[:, 320:].any()
 
 
+@pytest.mark.parametrize("yaw", [0.0, 30.0])
+def test_pictures_draw_the_mesh_within_the_face_outline(small_model, yaw):
+    from d3dmm.render.pictures import face_region, footprint, render_in
+
+    exact = _fit(small_model, tx=320, ty=240, ppm=1.5, yaw=yaw)
+    r = FitResult(exact.alpha, exact.pose, small_model, exact.initial_landmarks, jaw="outline")
+    region = face_region(r, (480, 640))
+    shown, whole = footprint(r, region), render_in(r, region).mask
+    assert shown.sum() > 0.6 * whole.sum()
+    assert not (shown & ~whole).any()
+    # The exact fit's outline points are where an annotator puts the jaw: the pictured mesh stays
+    # within them, to a pixel, where every triangle of the model reaches past (the built-in mesh goes
+    # on under the chin).
+    pixel = 1.0 / np.linalg.norm(r.landmarks[36] - r.landmarks[45])
+    assert mesh_spill(shown, r.landmarks, region[:2]) <= 1.5 * pixel
+    assert mesh_spill(whole, r.landmarks, region[:2]) > 5 * pixel
+
+
 # -- the output plan ----------------------------------------------------------------------
 def test_output_names_that_would_clash_are_made_apart_or_refused():
     assert [str(n) for n in plan_names(["a/grid.png", "b/grid_face1.npz", "c/x.jpg", "d/x_depth.png", "e/y_faces.png",

@@ -4,6 +4,9 @@ The mesh is rendered with the renderer (:mod:`d3dmm.render.renderer`) into the f
 neighbourhood only (a full-HD photo costs no full-frame arrays per face), lit from above left
 with a Blinn-Phong highlight, so the fitted shape is visible, and drawn with a thin outline;
 the landmarks are markers sized to the face (its outer-eye-corner distance), not the image.
+The pictures draw the face within its outline (:func:`outline_polygon`: the jaw outline at the
+fit's own pose, closed above the head), where a landmarker puts the face's edge: not the chin's
+underside, the neck or a whole-head model's ears. Mesh files keep every triangle.
 """
 
 from __future__ import annotations
@@ -70,6 +73,69 @@ def render_in(result, region, zoom=1.0):
     return MeshRenderer(vertices, result.triangles).render(h, w, scale * zoom, albedo=albedo, light=MESH_LIGHT)
 
 
+def outline_polygon(model, shape, rotation, xy, up):
+    """The face's outline as a closed polygon in picture coordinates, or None for a model
+    without the whole jaw contour.
+
+    The jaw points (0-16) where the shape's outline lies under ``rotation`` (the contour
+    candidates' pick, :func:`d3dmm.core.contour.outline_vertices`; the chin its vertex), then
+    up past the top of the head from the last and the first.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    shape : (n, 3) float, mm, model frame
+    rotation : (3, 3) float
+    xy : (n, 2) float
+        The vertices' picture coordinates, px.
+    up : (2,) float
+        The picture direction of the model's up (-y).
+
+    Returns
+    -------
+    (19, 2) float or None
+    """
+    from d3dmm.core.contour import contour_candidates, outline_vertices
+    from d3dmm.core.landmarks import JAW
+
+    ids = np.asarray(model.landmark_ids)[list(JAW)]
+    if np.any(ids < 0):
+        return None
+    picks = outline_vertices(contour_candidates(model), shape, rotation)
+    jaw = xy[[picks.get(i, int(v)) for i, v in zip(JAW, ids)]]
+    up = np.asarray(up, dtype=float)
+    norm = np.linalg.norm(up)
+    up = up / norm if norm > 1e-6 else np.array([0.0, -1.0])
+    reach = 2.0 * float(np.ptp(xy, axis=0).max())
+    return np.vstack([jaw, jaw[-1] + reach * up, jaw[0] + reach * up])
+
+
+def _inside(polygon, height, width):
+    """(height, width) bool: the pixels whose centres ``polygon`` (k, 2) px covers (all where None)."""
+    import cv2
+
+    mask = np.zeros((height, width), np.uint8)
+    if polygon is None:
+        mask[:] = 1
+        return mask.astype(bool)
+    cv2.fillPoly(mask, [np.rint(polygon * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    return mask.astype(bool)
+
+
+def footprint(result, region, zoom=1.0):
+    """(h, w) bool: the pixels of ``region`` (x0, y0, x1, y1), magnified by ``zoom``, where the
+    pictures draw the fitted mesh (:func:`render_in`'s hits within :func:`outline_polygon`)."""
+    view = render_in(result, region, zoom)
+    return view.mask & _fit_outline(result, region, zoom, view.height, view.width)
+
+
+def _fit_outline(result, region, zoom, height, width):
+    xy = (result.vertices[:, :2] - np.asarray(region[:2], dtype=float)) * zoom
+    rotation = result.pose.rotation
+    polygon = outline_polygon(result.model, result.model.instance(result.alpha), rotation, xy, -rotation[:2, 1])
+    return _inside(polygon, height, width)
+
+
 def draw_fit(picture, result, region, zoom=1.0, at=(0, 0), opacity=MESH_OPACITY):
     """Draw one fit onto ``picture`` (H, W, 3) uint8 in place: the shaded mesh, its outline and the
     fitted landmarks. The mesh is rendered in ``region`` (x0, y0, x1, y1) of the image, magnified by
@@ -80,16 +146,17 @@ def draw_fit(picture, result, region, zoom=1.0, at=(0, 0), opacity=MESH_OPACITY)
     view = render_in(result, region, zoom)
     origin = np.array([x0, y0], dtype=float)
     h, w = picture.shape[:2]
-    rows, cols = np.divmod(view.pixels, view.width)
+    shown = _fit_outline(result, region, zoom, view.height, view.width).reshape(-1)[view.pixels]
+    rows, cols = np.divmod(view.pixels[shown], view.width)
     rows, cols = rows + at[1], cols + at[0]
     ok = (rows < h) & (cols < w)
     rows, cols = rows[ok], cols[ok]
     under = picture[rows, cols].astype(float)
-    mesh = 255.0 * np.asarray(view.hit_colour)[ok]
+    mesh = 255.0 * np.asarray(view.hit_colour)[shown][ok]
     picture[rows, cols] = np.clip((1 - opacity) * under + opacity * mesh, 0, 255).astype(np.uint8)
     size = face_size(result) * zoom
     mask = np.zeros((view.height, view.width), np.uint8)
-    mask.reshape(-1)[view.pixels] = 255
+    mask.reshape(-1)[view.pixels[shown]] = 255
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(picture, contours, -1, OUTLINE_RGB, max(1, round(size / 70)), cv2.LINE_AA,
                      offset=(int(at[0]), int(at[1])))
@@ -164,6 +231,8 @@ def frontal_view(result, size):
     front = shape - centre + [size / 2 / ppm, size / 2 / ppm, 1000.0]
     albedo = np.broadcast_to(MESH_RGB, (len(front), 3))
     view = MeshRenderer(front, result.triangles).render(size, size, ppm, albedo=albedo, light=MESH_LIGHT)
+    polygon = outline_polygon(result.model, shape, np.eye(3), front[:, :2] * ppm, (0.0, -1.0))
+    shown = _inside(polygon, size, size).reshape(-1)[view.pixels]
     panel = np.full((size * size, 3), 255, np.uint8)
-    panel[view.pixels] = np.rint(255 * np.asarray(view.hit_colour)).astype(np.uint8)
+    panel[view.pixels[shown]] = np.rint(255 * np.asarray(view.hit_colour)[shown]).astype(np.uint8)
     return panel.reshape(size, size, 3)
