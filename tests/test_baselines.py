@@ -34,3 +34,36 @@ def test_too_few_landmarks(small_model):
     lm[:3] = 1.0
     with pytest.raises(ValueError, match="3 usable"):
         landmark_linear_fit(small_model, lm)
+
+
+def test_the_variable_projection_fit_reaches_the_joint_least_squares_minimum(small_model):
+    """The landmark fit (shape solved at each pose, Gauss-Newton on the pose) against scipy's
+    least_squares on shape and pose together, on noisy landmarks of a turned face."""
+    from scipy.optimize import least_squares
+
+    from d3dmm.core.rotation import rotvec_to_matrix
+    from d3dmm.fit.landmark_fit import START_ITERATIONS
+
+    m, k, lam = small_model, 12, 9.0
+    rng = np.random.default_rng(5)
+    truth = WeakPerspectivePose.from_euler(1.4, 25, -8, 4, tx=320, ty=240)
+    lm2d = truth.project(m.landmarks(m.sample_alpha(rng, k))) + rng.normal(0, 2.0, (68, 2))
+    use = m.defined_landmarks
+    sub = m.landmark_submodel(use, k)
+    prior = np.sqrt(lam / m.variances[:k])
+
+    def residuals(p):
+        shape = sub.shape(p[:k]) @ rotvec_to_matrix(p[k + 1 : k + 4]).T
+        r = lm2d[use] - (np.exp(p[k]) * shape[:, :2] + p[k + 4 :])
+        return np.concatenate([r.reshape(-1), prior * p[:k]])
+
+    _, start = mean_shape_fit(m, lm2d)
+    x0 = np.concatenate([np.zeros(k), [start.log_scale], start.rotvec, [start.tx, start.ty]])
+    ref = least_squares(residuals, x0, xtol=1e-14, ftol=1e-14, gtol=1e-14).x
+    alpha, pose = landmark_linear_fit(m, lm2d, lam=lam, n_components=k, pose=start, iterations=30)
+    np.testing.assert_allclose(alpha[:k] / m.std[:k], ref[:k] / m.std[:k], atol=1e-5)
+    np.testing.assert_allclose(pose.project(m.landmarks(alpha)), WeakPerspectivePose(
+        ref[k], ref[k + 1 : k + 4], ref[k + 4], ref[k + 5], 0.0).project(m.landmarks(np.r_[ref[:k]])), atol=1e-4)
+    # The start's few steps land near it.
+    few, few_pose = landmark_linear_fit(m, lm2d, lam=lam, n_components=k, pose=start, iterations=START_ITERATIONS)
+    assert np.abs(few_pose.project(m.landmarks(few)) - pose.project(m.landmarks(alpha))).max() < 0.5

@@ -34,7 +34,7 @@ RENDER_SIZE = (240, 320)  # height, width px
 PIXELS_PER_MM = 0.9
 # Part of the cache key, with the fitter format and the settings here: raise it whenever the
 # default fitter is built in a way those do not show, so that no fitter built otherwise is reused.
-RECIPE = 8  # 8: the start of 6 Gauss-Newton steps (START_ITERATIONS)
+RECIPE = 9  # 9: the start by variable projection, 3 pose steps (START_ITERATIONS); 8: 6 joint steps
 # In the annotation world, as photographs' landmarkers are (dlib's learned 300-W): renders with
 # landmarks as people click them, and the cascade starting from the contour-aware landmark fit,
 # so that the jaw points are outline points. Its 40 shape components with a 1 mm landmark noise

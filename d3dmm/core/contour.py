@@ -76,15 +76,20 @@ class CandidateTable:
         Candidate rows per landmark, padded with the landmark's first candidate.
     valid : (J, c) bool
         Where ``index`` is a candidate rather than padding.
+    side : (J,) float, optional
+        Each strip's side of the face (+1 image right of a frontal face, -1 left); None: found
+        from the vertices at each pick.
     """
 
     landmarks: np.ndarray
     index: np.ndarray
     valid: np.ndarray
+    side: np.ndarray | None = None
 
     @classmethod
-    def of(cls, candidates):
-        """The table of a ``{iBUG index: (c,) int}`` mapping (:func:`contour_candidates`)."""
+    def of(cls, candidates, vertices=None):
+        """The table of a ``{iBUG index: (c,) int}`` mapping (:func:`contour_candidates`); with
+        ``vertices`` (the mean shape's rows it indexes), its strips' sides once."""
         keys = list(candidates)
         width = max((len(candidates[i]) for i in keys), default=1)
         index = np.zeros((len(keys), width), dtype=np.int64)
@@ -93,18 +98,29 @@ class CandidateTable:
             c = np.asarray(candidates[i], dtype=np.int64)
             index[row], valid[row, : len(c)] = c[0], True
             index[row, : len(c)] = c
-        return cls(np.asarray(keys, dtype=np.int64), index, valid)
+        table = cls(np.asarray(keys, dtype=np.int64), index, valid)
+        if vertices is None:
+            return table
+        return cls(table.landmarks, index, valid, table._sides(np.asarray(vertices, dtype=float)))
+
+    def _sides(self, vertices):
+        # A strip lies wholly on its side of the face (at least half the landmark's |x| out).
+        return np.sign(np.sum(vertices[self.index, 0] * self.valid, axis=1))
 
     def pick(self, vertices, rotation):
         """(J,) int: the row of ``vertices`` each landmark takes under ``rotation`` (see :func:`outline_vertices`)."""
         rotation = np.asarray(rotation)
-        axis = rotation[:2, 0] / max(np.linalg.norm(rotation[:2, 0]), 1e-12)
-        pts = vertices[self.index]  # (J, c, 3)
-        # A strip lies wholly on its side of the face (at least half the landmark's |x| out).
-        side = np.sign(np.sum(pts[..., 0] * self.valid, axis=1))
-        # The image position along the face's horizontal axis, (R v)[:2] @ axis, for every candidate.
-        out = np.where(self.valid, side[:, None] * (pts @ (rotation[:2].T @ axis)), -np.inf)
-        return self.index[np.arange(len(self.index)), np.argmax(out, axis=1)]
+        axis = rotation[:2, 0] / max(float(np.hypot(rotation[0, 0], rotation[1, 0])), 1e-12)
+        # The image position along the face's horizontal axis, (R v)[:2] @ axis, of every vertex
+        # once, then gathered per candidate (every fit's start calls this at each step).
+        along = vertices @ (rotation[:2].T @ axis)
+        side = self._sides(vertices) if self.side is None else self.side
+        out = np.where(self.valid, side[:, None] * along[self.index], -np.inf)
+        return self.index[self._rows, np.argmax(out, axis=1)]
+
+    @property
+    def _rows(self):
+        return np.arange(len(self.index))
 
 
 def outline_vertices(candidates, vertices, rotation):

@@ -8,6 +8,8 @@ the matrix is ``R = Rz(roll) @ Ry(yaw) @ Rx(pitch)``, right-handed, in degrees.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -16,12 +18,18 @@ def rotvec_to_matrix(rotvec):
     """Rotation vector(s) ``(..., 3)`` in radians to matrices ``(..., 3, 3)``."""
     rotvec = np.asarray(rotvec, dtype=float)
     if rotvec.shape == (3,):
-        # Rodrigues' formula: one vector is the fitter's hot path, where scipy's overhead dominates.
-        theta = float(np.sqrt(rotvec @ rotvec))
-        k = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]])
-        if theta < 1e-8:
-            return np.eye(3) + k + 0.5 * k @ k
-        return np.eye(3) + (np.sin(theta) / theta) * k + ((1.0 - np.cos(theta)) / theta**2) * (k @ k)
+        # Rodrigues' formula in scalars: one vector is the fitter's hot path, where scipy's and
+        # numpy's per-call overheads dominate.
+        x, y, z = rotvec.tolist()
+        theta2 = x * x + y * y + z * z
+        if theta2 < 1e-16:
+            a, b = 1.0, 0.5
+        else:
+            theta = math.sqrt(theta2)
+            a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
+        return np.array([[1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+                         [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+                         [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
     return Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(rotvec.shape[:-1] + (3, 3))
 
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import numpy as np
+from scipy.linalg.lapack import dgesv
 
 from d3dmm.core.rotation import rotvec_to_matrix
 
@@ -258,11 +259,20 @@ def iterate(evaluate, state, *, iterations, rotation=None, prior=None, damping=0
             cost += float(d @ pd)
         if damping:
             H[np.diag_indices(len(H))] *= 1.0 + damping
-        step = np.linalg.solve(H, g)
+        step = _solve(H, g)
         state = update(state, step) if update is not None else default_update(state, step, rotation)
         yield Iteration(i, cost, float(np.sqrt(step @ step)), step, state)
         if tol is not None and np.abs(step).max() < tol:
             return
+
+
+def _solve(H, g):
+    """``H^-1 g`` by LAPACK's LU solve (numpy's ``solve`` costs several times more for the small
+    systems of a fit's every step); numpy's error for a singular ``H``."""
+    _, _, step, info = dgesv(H, g)
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return step
 
 
 def solve(evaluate, state, **options):
