@@ -92,16 +92,22 @@ class FitResult:
         if self.jaw == "outline":
             from d3dmm.core.contour import contour_candidates, outline_vertices
 
-            outline = outline_vertices(contour_candidates(self.model), self.model.instance(self.alpha), self.pose.rotation)
+            outline = outline_vertices(contour_candidates(self.model), self.shape, self.pose.rotation)
             ids = list(outline)
             out[ids] = self.vertices[[outline[i] for i in ids], :2]
         return out
 
     @cached_property
+    def shape(self):
+        """(n, 3) float, mm, model frame: the fitted shape (computed once: the landmarks, the mesh
+        and every picture use it)."""
+        return self.model.instance(self.alpha)
+
+    @cached_property
     def vertices(self):
         """(n, 3) float: the fitted shape in image coordinates: x, y in pixels, z in pixels too
         (depth scaled by the pose scale, so the mesh is a similarity of the face)."""
-        rotated = self.model.instance(self.alpha) @ self.pose.rotation.T
+        rotated = self.shape @ self.pose.rotation.T
         s = self.pose.scale
         return np.column_stack([s * rotated[:, :2] + [self.pose.tx, self.pose.ty], s * rotated[:, 2]])
 

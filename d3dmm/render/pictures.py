@@ -132,7 +132,7 @@ def footprint(result, region, zoom=1.0):
 def _fit_outline(result, region, zoom, height, width):
     xy = (result.vertices[:, :2] - np.asarray(region[:2], dtype=float)) * zoom
     rotation = result.pose.rotation
-    polygon = outline_polygon(result.model, result.model.instance(result.alpha), rotation, xy, -rotation[:2, 1])
+    polygon = outline_polygon(result.model, result.shape, rotation, xy, -rotation[:2, 1])
     return _inside(polygon, height, width)
 
 
@@ -225,7 +225,7 @@ def faces_picture(image, results, labels=None, max_side=FACES_PICTURE_PX):
 
 def frontal_view(result, size):
     """The fitted shape, frontal and lit, in a ``size`` px square on white: (size, size, 3) uint8."""
-    shape = result.model.instance(result.alpha)
+    shape = result.shape
     ppm = 0.8 * size / max(np.ptp(shape[:, 1]), np.ptp(shape[:, 0]), 1e-6)
     centre = (shape.max(axis=0) + shape.min(axis=0)) / 2
     front = shape - centre + [size / 2 / ppm, size / 2 / ppm, 1000.0]
