@@ -14,15 +14,16 @@ Prints one JSON line: ``track_mae_deg``, ``frame_mae_deg``, ``jitter_track_deg``
 ``jitter_frame_deg`` (each the mean over yaw, pitch and roll; jitter is the standard deviation of an
 angle's second difference over runs of consecutive found frames), ``track_fps`` (frames tracked
 without detection, on one core: thread pools limited to 1, the process pinned to one CPU; the
-detections' time apart, ``detect_ms``), ``redetections_per_100`` (on the occlusion-free part: no
+detections' time apart, ``detect_ms``; the tracking thread's CPU time, ``time.thread_time``, as the
+machine's cores are shared: wall-clock frames per second beside it, ``track_fps_wall``), ``redetections_per_100`` (on the occlusion-free part: no
 occlusion, blur or leaving within 5 frames; the first frame's detection not counted),
 ``recovery_frames`` (from the first frame the face is back wholly in the picture to the first
 frame tracked on it again, landmarks within 0.1 of the face's size), the same with ``_adapt`` for
 online adaptation on, the same with ``_aam`` for ``--method aam`` (an AAM built from 40 renders of
 other identities, inverse compositional; its MAE on the frames where it and the per-frame fit found
 the face, ``frame_mae_deg_aam_frames`` the per-frame fit's there); the joint fit's ``joint_k3_rmse_mm``, ``joint_k5_rmse_mm``, ``single_rmse_mm``
-(depth RMSE of the shape under the true pose, ``ours``) and the same ``_by_method`` (``landmark_joint``
-against ``landmark``) on K-view sets of 8 identities (20 without ``--quick``); and ``bars`` (each
+(depth RMSE of the shape under the true pose, ``ours``) and the same ``_by_method`` (``ours_joint``,
+``landmark_joint`` and ``mff_joint``; single views: ``ours``, ``landmark_contour``, ``mff``) on K-view sets of 8 identities (20 without ``--quick``); and ``bars`` (each
 issue bar, met or not).
 """
 
@@ -63,23 +64,27 @@ def clean_frames(truth, events, n, margin=5):
 
 
 def run_tracker(tracker, images):
-    """Per frame: (angles (n, 3), statuses, landmarks (n, 68, 2), tracked seconds list, detect seconds list)."""
+    """Per frame: (angles (n, 3), statuses, landmarks (n, 68, 2), tracked seconds list, detect seconds list,
+    tracked wall seconds list). Seconds are the tracking thread's CPU time (``time.thread_time``): on a
+    machine whose cores other processes share, wall time counts their turns too (``track_fps_wall``)."""
     n = len(images)
     angles, lms = np.full((n, 3), np.nan), np.full((n, 68, 2), np.nan)
-    statuses, tracked_s, detect_s = [], [], []
+    statuses, tracked_s, detect_s, wall_s = [], [], [], []
     for i, image in enumerate(images):
-        t0 = time.perf_counter()
+        t0, w0 = time.thread_time(), time.perf_counter()
         fit = tracker.step(i, image)
-        dt = time.perf_counter() - t0
+        dt, wall = time.thread_time() - t0, time.perf_counter() - w0
         (tracked_s if fit.status == "tracked" else detect_s).append(dt)
+        if fit.status == "tracked":
+            wall_s.append(wall)
         statuses.append(fit.status)
         if fit.pose is not None:
             angles[i] = fit.pose.euler
             lms[i] = fit.landmarks
-    return angles, statuses, lms, tracked_s, detect_s
+    return angles, statuses, lms, tracked_s, detect_s, wall_s
 
 
-def scores(angles, statuses, lms, tracked_s, detect_s, truth, events, usable, common, prefix=""):
+def scores(angles, statuses, lms, tracked_s, detect_s, wall_s, truth, events, usable, common, prefix=""):
     n = len(statuses)
     true = np.column_stack([truth["yaw_deg"], truth["pitch_deg"], truth["roll_deg"]])
     clean = clean_frames(truth, events, n)
@@ -100,6 +105,7 @@ def scores(angles, statuses, lms, tracked_s, detect_s, truth, events, usable, co
         "tracked_fraction": float((usable & found).sum() / usable.sum()),
         "jitter_track_deg": float(np.nanmean(jitter(np.where(clean[:, None], angles, np.nan)))),
         "track_fps": float(len(tracked_s) / sum(tracked_s)),
+        "track_fps_wall": float(len(wall_s) / sum(wall_s)),
         "detect_ms": float(1e3 * np.mean(detect_s)) if detect_s else None,
         "redetections_per_100": float(100 * redetected[clean].sum() / clean.sum()),
         "recovery_frames": int(good[0] - back) if good else None,
@@ -111,40 +117,36 @@ def scores(angles, statuses, lms, tracked_s, detect_s, truth, events, usable, co
 def joint_scores(fitter, n_identities):
     """Depth RMSE (mm) of the shape under the true pose: single-view fits against joint fits of
     K = 3 and 5 views of one identity (training/joint_views.py's plan), scored on the same first
-    three views; ``ours`` (the cascade, Fitter.fit_joint) and the pooled landmark fit."""
-
-    from d3dmm.core.contour import contour_candidates
-    from d3dmm.fit.joint import JOINT_START_COMPONENTS, landmark_joint_fit
-    from d3dmm.training.config import DataConfig
+    three views, by the evaluation's methods (training/methods: ``ours`` and ``ours_joint``,
+    ``landmark_contour`` and ``landmark_joint``, ``mff`` and ``mff_joint``, each from the fitter as
+    ``d3dmm evaluate`` takes them), from the renders' landmarks."""
+    from d3dmm.training.config import Config, DataConfig
     from d3dmm.training.joint_views import VIEW_PLAN, shape_rmse_mm, view_sets
+    from d3dmm.training.methods.base import Start
+    from d3dmm.training.methods.registry import REGISTRY
 
     model = fitter.model
     fitter = _replace_landmarker(fitter)
-    contour = contour_candidates(model)
+    config = Config()
+    pairs = {"ours": "ours_joint", "landmark_contour": "landmark_joint", "mff": "mff_joint"}  # single: joint
+    methods = {name: REGISTRY[name](model, config).from_fitter(fitter) for pair in pairs.items() for name in pair}
     data = DataConfig(seed=5, samples_per_identity=len(VIEW_PLAN), height=240, width=320, pixels_per_mm=0.9)
-    rows = {"single": [], "k3": [], "k5": [], "landmark_single": [], "landmark_k3": [], "landmark_k5": []}
-
-    def landmark_alpha(lms):
-        return landmark_joint_fit(model, lms, fitter.start.sigma_mm, JOINT_START_COMPONENTS, contour=contour)[0]
-
+    rows = {(name, k): [] for name in pairs for k in (1, 3, 5)}
     for views in view_sets(model, n_identities, len(VIEW_PLAN), data=data):
-        images, lms = [v.image for v in views], [v.landmarks.astype(float) for v in views]
+        starts = [Start(v.landmarks.astype(float)) for v in views]
         scored = views[:3]
-        rows["single"].append(np.mean([shape_rmse_mm(model, fitter.fit(im, landmarks=lm).alpha, v)
-                                       for im, lm, v in zip(images, lms, scored)]))
-        rows["landmark_single"].append(np.mean([shape_rmse_mm(model, landmark_alpha([lm]), v)
-                                                for lm, v in zip(lms, scored)]))
-        for k in (3, 5):
-            shared = fitter.fit_joint(images[:k], landmarks=lms[:k])[0].alpha
-            rows[f"k{k}"].append(np.mean([shape_rmse_mm(model, shared, v) for v in scored]))
-            shared = landmark_alpha(lms[:k])
-            rows[f"landmark_k{k}"].append(np.mean([shape_rmse_mm(model, shared, v) for v in scored]))
-    m = {k: float(np.mean(v)) for k, v in rows.items()}
-    return {"joint_identities": n_identities, "joint_k3_rmse_mm": m["k3"], "joint_k5_rmse_mm": m["k5"],
-            "single_rmse_mm": m["single"],
-            "joint_k3_rmse_mm_by_method": {"ours_joint": m["k3"], "landmark_joint": m["landmark_k3"]},
-            "joint_k5_rmse_mm_by_method": {"ours_joint": m["k5"], "landmark_joint": m["landmark_k5"]},
-            "single_rmse_mm_by_method": {"ours": m["single"], "landmark": m["landmark_single"]}}
+        for single, joint in pairs.items():
+            rows[single, 1].append(np.mean([shape_rmse_mm(model, methods[single].fit_image(v.image, st).alpha, v)
+                                            for v, st in zip(scored, starts)]))
+            for k in (3, 5):
+                shared = methods[joint].fit_images([v.image for v in views[:k]], starts[:k])[0].alpha
+                rows[single, k].append(np.mean([shape_rmse_mm(model, shared, v) for v in scored]))
+    m = {key: float(np.mean(v)) for key, v in rows.items()}
+    return {"joint_identities": n_identities, "joint_k3_rmse_mm": m["ours", 3], "joint_k5_rmse_mm": m["ours", 5],
+            "single_rmse_mm": m["ours", 1],
+            "joint_k3_rmse_mm_by_method": {joint: m[single, 3] for single, joint in pairs.items()},
+            "joint_k5_rmse_mm_by_method": {joint: m[single, 5] for single, joint in pairs.items()},
+            "single_rmse_mm_by_method": {single: m[single, 1] for single in pairs}}
 
 
 def build_test_aam(model, progress=False):

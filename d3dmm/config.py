@@ -121,6 +121,13 @@ def coerce_value(where, key, value, expected, items=None):
             if isinstance(value, list) and all(isinstance(v, str) for v in value):
                 return list(value)
             raise ValueError(f"{where} {key}: expected a list of strings, got {value!r}")
+        if items == "pairs":  # e.g. [data] views: [[yaw, pitch], ...]
+            if isinstance(value, list) and all(
+                    isinstance(p, list) and len(p) == 2
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in p)
+                    for p in value):
+                return [[float(v) for v in p] for p in value]
+            raise ValueError(f"{where} {key}: expected a list of pairs of finite numbers ([[a, b], ...]), got {value!r}")
         if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
             if not all(math.isfinite(v) for v in value):
                 raise ValueError(f"{where} {key}: expected finite numbers, got {value!r}")

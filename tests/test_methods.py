@@ -64,7 +64,7 @@ def test_unknown_and_unavailable_methods_are_clear_errors(tmp_path, monkeypatch,
     path.write_text('[evaluation]\nmethods = ["nope"]\n')
     assert main(["crossval", "--config", str(path), "--out", str(tmp_path / "cv")]) == 2
     err = capsys.readouterr().err
-    assert "[evaluation] methods: unknown method 'nope' (known: ours, ours+mff, landmark, landmark_contour, mff, eos, mean_shape, targets)" in err
+    assert "[evaluation] methods: unknown method 'nope' (known: ours, ours+mff, landmark, landmark_contour, mff, eos, mean_shape, targets, ours_joint, landmark_joint, mff_joint)" in err
     assert not (tmp_path / "cv").exists()  # refused before any work
     monkeypatch.setattr(registry.EosMethod, "unavailable", classmethod(lambda cls: "eos-py is not installed: pip x"))
     with pytest.raises(ValueError, match="method 'eos' cannot run here: eos-py is not installed: pip x"):

@@ -46,6 +46,21 @@ def test_the_adaptive_stage_learns_what_the_trained_stage_misses():
     assert stage.masked(keep).ridge is stage.ridge  # the pose-only copy adapts with it
 
 
+def test_a_pose_only_stage_computes_its_pose_outputs_alone_and_the_same():
+    from d3dmm.track.lowrank import OutputSubset
+
+    rng = np.random.default_rng(3)
+    keep = np.r_[np.zeros(6, bool), np.ones(6, bool)]
+    x = rng.normal(size=(4, 50))
+    for stage in (LinearRegressor(rng.normal(size=(50, 12)).astype(np.float32), rng.normal(size=12)),
+                  LowRankRegressor.of(LinearRegressor(rng.normal(size=(50, 12)), rng.normal(size=12)), 4)):
+        subset = OutputSubset(stage, keep)
+        assert subset.w.shape[1] == 6  # only the pose columns are kept (and multiplied)
+        # The masked stage's updates, to single precision's rounding.
+        np.testing.assert_allclose(subset.predict(x), stage.masked(keep).predict(x), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(subset.predict(x[0]), stage.masked(keep).predict(x[0]), rtol=0, atol=1e-5)
+
+
 def test_pooled_features_sum_each_landmarks_cells():
     x = np.arange(2 * (3 * 2 + 2), dtype=float)  # 2 landmarks, 3 cells of 2 channels, then 4 residuals
     np.testing.assert_array_equal(pooled(x, 2, 2), [0 + 2 + 4, 1 + 3 + 5, 6 + 8 + 10, 7 + 9 + 11, 12, 13, 14, 15])
@@ -329,3 +344,27 @@ def test_fit_joint_shares_one_shape_and_poses_each_view(tracked_video, small_mod
     assert main(["fit", "--joint", str(tmp_path / "v0.png"), "--out", str(tmp_path / "o"), "--fitter",
                  str(root / "fitter.npz")]) == 2
     assert "--joint: expected at least 2 images of one face, got 1" in capsys.readouterr().err
+
+
+def test_detect_every_is_checked():
+    from d3dmm.track.tracker import Tracker
+
+    with pytest.raises(ValueError, match="detect_every: expected 1 to 100 frames, got 0"):
+        Tracker(None, detect_every=0)
+
+
+@pytest.mark.slow
+def test_with_detect_every_2_the_settled_tracker_runs_the_landmark_detector_every_other_frame(tracked_video):
+    from d3dmm.track.tracker import Tracker
+
+    root, fitter, check = tracked_video
+    tracker = Tracker(fitter, check=check, detect_every=2)
+    follow, ran = tracker._follow, []
+    tracker._follow = lambda image: ran.append(True) or follow(image)
+    skipped = []
+    for i, image in FrameSource(root / "video" / "frames").frames():
+        before = len(ran)
+        fit = tracker.step(i, image)
+        skipped.append(fit.status == "tracked" and len(ran) == before)
+    assert sum(skipped) >= 10
+    assert not any(a and b for a, b in zip(skipped, skipped[1:]))  # never two frames in a row without it

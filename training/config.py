@@ -23,7 +23,7 @@ MAXIMA = {"data": {"identities": 100_000, "samples_per_identity": 100, "samples"
           "cascade": {"stages": 100, "detector_stages": 100, "augmentations": 100, "detector_perturbations": 100,
                       "shape_components": 1000, "min_identities": 100_000, "min_samples": 1_000_000},
           "evaluation": {"folds": 100, "lambda_samples": 100_000, "bootstrap": 100_000, "register_jobs": 256,
-                         "fold_jobs": 256, "slow_subset": 1_000_000},
+                         "fold_jobs": 256, "slow_subset": 1_000_000, "joint_views": 100},
           "mff": {"shape_components": 1000, "albedo_components": 1000, "vertices": 1_000_000},
           "aam": {"levels": 6, "shape_components": 1000, "appearance_components": 1000, "cootes_perturbations": 100,
                   "iterations": 1000}}
@@ -76,6 +76,9 @@ class DataConfig:
     albedo_detail: float = 0.04
     previews: bool = False
     compress: bool = False  # zip-compress sample files (smaller, slower)
+    # A view plan: [yaw_deg, pitch_deg] of each of V views (roll 0), e.g. [[0, 0], [-30, 0], [30, 0]];
+    # an identity's sample j takes view j % V instead of a random pose (empty: random poses).
+    views: list = field(default_factory=list, metadata={"items": "pairs"})
 
     def validate(self, where):
         for key in ("identities", "samples_per_identity", "height", "width"):
@@ -96,6 +99,32 @@ class DataConfig:
         check_at_most(where, "identities * samples_per_identity", self.identities * self.samples_per_identity,
                       MAXIMA["data"]["samples"])
         check_seed(where, "seed", self.seed)
+        check_views(where, self.views, self.samples_per_identity)
+
+
+def check_views(where, views, samples_per_identity):
+    """Refuse a view plan that is not V pairs (yaw, pitch) within +-90 degrees, or whose V does not
+    divide ``samples_per_identity`` (each identity takes the plan's views in turn, whole)."""
+    if not views:
+        return
+    check_at_most(where, "views", len(views), MAXIMA["data"]["samples_per_identity"])
+    for v, (yaw, pitch) in enumerate(views):
+        if not (-90.0 <= yaw <= 90.0 and -90.0 <= pitch <= 90.0):
+            raise ValueError(f"{where} views: view {v} [yaw, pitch] = [{yaw:g}, {pitch:g}]: expected both within "
+                             "[-90, 90] degrees")
+    if samples_per_identity % len(views):
+        raise ValueError(f"{where} views: {len(views)} views, but samples_per_identity = {samples_per_identity}: "
+                         "expected a multiple of the number of views (each identity takes the views in turn)")
+
+
+def data_settings(data):
+    """``[data]`` as a data set records it (manifest, samples' ``made_with``): without ``views``
+    when there is no view plan, so a data set made before the key, or without a plan, is still
+    this config's."""
+    settings = dataclasses.asdict(data)
+    if not settings["views"]:
+        del settings["views"]
+    return settings
 
 
 @dataclass
@@ -118,8 +147,9 @@ class CascadeConfig:
     updater: str = "ridge"  # "ridge" (one per stage), or "fixed" (the first stage's, repeated: AAM-style)
     per_parameter: bool = True  # lambda and the stop per parameter (else one lambda and one stop per stage)
     photometric: bool = False  # disturb the cascade's training images as photos differ from renders
-    # Stream the cascade's training rows above this many augmented samples (memory bounded: no
-    # image's gradients held, moments instead of the feature matrix); 0: always.
+    # Stream the cascade's training rows above this many augmented samples, and the landmark
+    # detector's above this many disturbed boxes (memory bounded: no image's gradients or crops
+    # held, moments instead of the feature matrix); 0: always.
     stream_above: int = 2000
     detector_stages: int = 4
     detector_perturbations: int = 4
@@ -175,6 +205,9 @@ class EvaluationConfig:
     # "ours" (the fold's landmark detector), "dlib" (dlib's 68-point predictor in the same box),
     # "aam" (an AAM built per fold from the training images, [aam], started in the same box).
     landmarker: str = "ours"
+    # K >= 2: the joint methods (ours_joint, landmark_joint, mff_joint) are scored too, each on
+    # sets of K test samples of one identity fitted together (1: none, the runs of before).
+    joint_views: int = 1
 
     def validate(self, where):
         if self.folds < 2:
@@ -185,6 +218,7 @@ class EvaluationConfig:
         check_lambdas(where, "eos_lambdas", self.eos_lambdas)
         check_positive(where, "register_jobs", self.register_jobs)
         check_positive(where, "fold_jobs", self.fold_jobs)
+        check_positive(where, "joint_views", self.joint_views)
         if self.slow_subset < 0:
             raise ValueError(f"{where} slow_subset: expected 0 (every sample) or a positive count, got {self.slow_subset}")
         if self.landmarker not in LANDMARKERS:
@@ -295,11 +329,15 @@ class Config:
 
 def run_settings(config):
     """``config`` as the settings a run directory records (crossval, learning-curve): the keys
-    added with the AAM (``[evaluation] landmarker``, ``[aam]``) only where they change the run, so a
+    added with the AAM (``[evaluation] landmarker``, ``[aam]``) and the joint fit (``[evaluation]
+    joint_views``, ``[data] views``) only where they change the run, so a
     directory made before them, or with their defaults, is still this run's."""
     settings = dataclasses.asdict(config)
+    settings["data"] = data_settings(config.data)
     if settings["evaluation"]["landmarker"] == "ours":
         del settings["evaluation"]["landmarker"]
+    if settings["evaluation"]["joint_views"] == 1:
+        del settings["evaluation"]["joint_views"]
     if config.evaluation.landmarker != "aam":
         del settings["aam"]
     return settings

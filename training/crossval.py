@@ -29,7 +29,7 @@ from d3dmm.workers import task_backend
 from .config import run_settings
 from .detector import disturb_box
 from .methods.base import Start, TrainingSet, posed
-from .methods.registry import REFERENCE, REGIONS, methods_of, ordered, resolve
+from .methods.registry import REFERENCE, REGIONS, REGISTRY, methods_of, ordered, resolve
 from .train import TrainingImage, check_updater, lambda_selection, train_detector
 
 # Per-sample values a method's summary averages besides the regions.
@@ -82,10 +82,13 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None,
     the same start on each test sample. With ``fits_path``, the test samples' fits by the
     methods that go in the figure (shape coefficients ``(m, k)`` mm, full pose vectors
     ``(m, 7)``) go to that ``.npz``. ``slow`` ((n,) bool, default every sample): the samples
-    the slow methods (``slow`` class attribute) are scored on.
+    the slow methods (``slow`` class attribute) are scored on. The joint methods (``joint``) fit
+    the test samples in sets of ``[evaluation] joint_views`` of one identity (:class:`JointSets`),
+    the slow ones the sets whose first sample is in ``slow``, and score each sample of a set into
+    its row (:func:`score_joint_set`).
     """
     if methods is None:
-        methods, _ = resolve(config.evaluation.methods)
+        methods, _ = resolve(config.evaluation.methods, joint_views=config.evaluation.joint_views)
     train_idx = np.flatnonzero((fold_of != fold) & (fold_of >= 0))  # a negative fold: left out
     test_idx = np.flatnonzero(fold_of == fold)
     # The image and landmarks only, not the 7 MB of depth: thousands of samples, read fast.
@@ -98,15 +101,18 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None,
     selection = lambda_selection(model, [files[i] for i in train_idx], detector, config, rng)
     training = TrainingSet(model, images, [targets[i] for i in train_idx], config, detector, detector_report, selection)
     fitted = [cls(model, config).fit(training) for cls in methods]
-    quick = [m for m in fitted if not m.slow]
+    single = [m for m in fitted if not m.joint]
+    joint = [m for m in fitted if m.joint]
+    quick = [m for m in single if not m.slow]
     landmarker = test_landmarker(config, detector, images)
     del images, training
-    rows, kept = [], {m.name: ([], []) for m in fitted if m.in_figure}
+    rows, kept = [], {m.name: ([], []) for m in single if m.in_figure}
+    sets = JointSets(config.evaluation.joint_views if joint else 1)
     for i in test_idx:
         s = load_sample(files[i])
         lm = landmarker.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
         fits = {}
-        row = score_sample(model, fitted if slow is None or slow[i] else quick, s, lm, targets[i], fits_out=fits)
+        row = score_sample(model, single if slow is None or slow[i] else quick, s, lm, targets[i], fits_out=fits)
         row.update(sample=str(files[i]), fold=int(fold), landmarks=np.round(lm, 2).tolist())
         if getattr(landmarker, "results", None):
             row["landmarker_converged"] = bool(landmarker.results[-1].converged)
@@ -114,6 +120,9 @@ def run_fold(model, files, targets, fold_of, fold, config, seed, fits_path=None,
         for name, (alphas, poses) in kept.items():
             alphas.append(fits[name].alpha)
             poses.append(fits[name].pose.full_vector)
+        views = sets.add(s, lm, row, slow is None or slow[i])
+        if views is not None:
+            score_joint_set(model, joint if views[0][3] else [m for m in joint if not m.slow], views)
     if fits_path is not None:
         save_npz(fits_path, {f"{m}/{k}": np.asarray(v) for m, (a, p) in kept.items() for k, v in (("alpha", a), ("pose", p))})
     record = {"fold": int(fold), "train_samples": int(len(train_idx)), "test_samples": int(len(test_idx)),
@@ -205,7 +214,6 @@ def score_sample(model, methods, sample, landmarks, target=None, fits_out=None):
         after a rigid alignment (``*_rigid``), coverage, its seconds, and pose errors when
         the sample has a true pose.
     """
-    truth = WeakPerspectivePose.from_vector(sample.pose) if sample.pose is not None else None
     row = {"identity": sample.identity}
     scorer = SampleScorer(model, sample)
     for method in methods:
@@ -217,20 +225,84 @@ def score_sample(model, methods, sample, landmarks, target=None, fits_out=None):
         seconds = time.perf_counter() - t0
         if fits_out is not None:
             fits_out[method.name] = fit
-        vertices = posed(model, sample, fit.alpha, fit.pose)
-        e, rigid = scorer.score(vertices), scorer.score_rigid(vertices)
-        scores = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
-                  "facial_component_complete": e.facial_component_complete, "coverage": e.coverage,
-                  "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component, "seconds": seconds}
-        if truth is not None:
-            scores.update(_pose_errors(fit.pose, truth))
-        if truth is not None and sample.alpha is not None and method.split_error:
-            # Where the error comes from: the fitted shape under the true pose, and the
-            # true shape under the fitted pose (synthetic data only).
-            scores["face_true_pose"] = scorer.score(posed(model, sample, fit.alpha, truth)).face
-            scores["face_true_shape"] = scorer.score(posed(model, sample, sample.alpha, fit.pose)).face
-        row[method.name] = scores
+        row[method.name] = fit_scores(model, scorer, fit, seconds, method.split_error)
     return row
+
+
+def fit_scores(model, scorer, fit, seconds, split_error=False):
+    """One fit of a sample scored by the protocol (:func:`score_sample`'s per-method record).
+
+    Parameters
+    ----------
+    model : MorphableModel
+    scorer : SampleScorer
+        Of the sample.
+    fit : FitResult
+    seconds : float
+        The fit's time.
+    split_error : bool
+        Add the error split (``face_true_pose``, ``face_true_shape``) on synthetic ground truth.
+    """
+    sample = scorer.sample
+    truth = WeakPerspectivePose.from_vector(sample.pose) if sample.pose is not None else None
+    vertices = posed(model, sample, fit.alpha, fit.pose)
+    e, rigid = scorer.score(vertices), scorer.score_rigid(vertices)
+    scores = {"face": e.face, "facial_component": e.facial_component, "face_complete": e.face_complete,
+              "facial_component_complete": e.facial_component_complete, "coverage": e.coverage,
+              "face_rigid": rigid.face, "facial_component_rigid": rigid.facial_component, "seconds": seconds}
+    if truth is not None:
+        scores.update(_pose_errors(fit.pose, truth))
+    if truth is not None and sample.alpha is not None and split_error:
+        # Where the error comes from: the fitted shape under the true pose, and the
+        # true shape under the fitted pose (synthetic data only).
+        scores["face_true_pose"] = scorer.score(posed(model, sample, fit.alpha, truth)).face
+        scores["face_true_shape"] = scorer.score(posed(model, sample, sample.alpha, fit.pose)).face
+    return scores
+
+
+class JointSets:
+    """Test samples gathered into sets of ``k`` of one identity, in the order they come.
+
+    :meth:`add` takes one scored sample; once its identity has ``k`` waiting, it returns them
+    (a list of ``(sample, landmarks, row, slow)``) and starts that identity's next set. An
+    identity's last samples short of ``k`` are in no set. ``k`` 1: no sets (``add`` returns None).
+    """
+
+    def __init__(self, k):
+        self.k = int(k)
+        self.waiting = {}
+
+    def add(self, sample, landmarks, row, slow=True):
+        if self.k < 2:
+            return None
+        views = self.waiting.setdefault(sample.identity, [])
+        views.append((sample, landmarks, row, bool(slow)))
+        if len(views) < self.k:
+            return None
+        del self.waiting[sample.identity]
+        return views
+
+
+def score_joint_set(model, methods, views):
+    """Every joint method's fit of one set of views, each view scored into its own row.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    methods : list of JointMethod
+    views : list of (Sample, (68, 2) landmarks px, row dict, slow flag)
+        One identity's K views (:class:`JointSets`); each row gets ``row[method.name]``, the
+        set's shared shape under that view's pose scored as :func:`fit_scores` (``seconds``: the
+        joint fit's over K).
+    """
+    samples = [v[0] for v in views]
+    starts = [Start(v[1]) for v in views]
+    for method in methods:
+        t0 = time.perf_counter()
+        fits = method.fit_images([s.image for s in samples], starts)
+        seconds = (time.perf_counter() - t0) / len(views)
+        for (sample, _, row, _), fit in zip(views, fits):
+            row[method.name] = fit_scores(model, SampleScorer(model, sample), fit, seconds, method.split_error)
 
 
 def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
@@ -249,7 +321,8 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
         The summary written to ``OUT/results.json``.
     """
     out = Path(out)
-    classes, skipped = resolve(config.evaluation.methods, have_targets=targets_dir is not None)
+    classes, skipped = resolve(config.evaluation.methods, have_targets=targets_dir is not None,
+                               joint_views=config.evaluation.joint_views)
     data = Dataset(data_dir, targets_dir)
     model = fitter.model
     own, fitter_model = data.model_fingerprint(), model_fingerprint(model)
@@ -259,7 +332,10 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
     if targets_dir is not None:
         data.check_targets(fitter_model)
     methods = [cls(model, config).from_fitter(fitter) for cls in classes]
-    quick = [m for m in methods if not m.slow]
+    joint = [m for m in methods if m.joint]
+    quick = [m for m in methods if not m.slow and not m.joint]
+    single = [m for m in methods if not m.joint]
+    sets = JointSets(config.evaluation.joint_views if joint else 1)
     slow = slow_subset(len(data.entries), config.evaluation.slow_subset, config.evaluation.seed)
     rng = np.random.default_rng(config.evaluation.seed)
     c = config.cascade
@@ -276,9 +352,12 @@ def evaluate(fitter, data_dir, out, config, targets_dir=None, progress=True):
                     t = load_target(tpath)
                     target = (t.alpha, t.pose)
             lm = landmarker.detect(s.image, disturb_box(landmark_box(s.landmarks), rng, c.box_scale, c.box_shift))
-            row = score_sample(model, methods if slow[k] else quick, s, lm, target)
+            row = score_sample(model, single if slow[k] else quick, s, lm, target)
             row["sample"] = str(path)
             rows.append(row)
+            views = sets.add(s, lm, row, slow[k])
+            if views is not None:
+                score_joint_set(model, joint if views[0][3] else [m for m in joint if not m.slow], views)
         except ValueError as exc:
             failures.append({"sample": str(path), "error": str(exc)})
     if not rows:
@@ -323,6 +402,7 @@ def summarise(rows, bootstrap=1000, seed=0, methods=None):
         for ``ours``, ``ratio_to`` and ``ratio_to_ci95``: ours over each other method.
     """
     methods = methods_of(rows) if methods is None else list(methods)
+    methods = [m for m in methods if any(m in row for row in rows)]  # a joint method with no full set: none
     summary = {}
     for m in methods:
         mine = [row for row in rows if m in row]
@@ -373,7 +453,12 @@ def report_markdown(summary, title, figures=(), skipped=None, notes=()):
         lines.append(f"| {m} | {s['facial_component']:.3f} | {s['face']:.3f} | {ratios} | "
                      f"{s.get('yaw_deg', float('nan')):.2f} | {s.get('pitch_deg', float('nan')):.2f} | "
                      f"{1000 * s.get('seconds', float('nan')):.1f} | {s.get('samples', '-')} |")
-    partial = [m for m in methods if summary[m].get("samples", n_max) < n_max]
+    joint = [m for m in methods if m in REGISTRY and REGISTRY[m].joint]
+    partial = [m for m in methods if summary[m].get("samples", n_max) < n_max and m not in joint]
+    if joint:
+        lines += ["", f"{', '.join(joint)}: each fits sets of `[evaluation] joint_views` test samples of one identity "
+                  "together (one shape, a pose per sample), and each sample of a set is scored with the set's shape "
+                  "under its own pose; an identity's samples short of a full set are scored by the other methods only."]
     if partial:
         lines += ["", f"{', '.join(partial)}: scored on a fixed random subset of {summary[partial[0]]['samples']} of "
                   f"the {n_max} test samples (`[evaluation] slow_subset`); every ratio with them is over that subset."]
@@ -438,7 +523,8 @@ def crossval(config, out, progress=True, scheduler=None):
 
     from .synth import synthesize
 
-    classes, skipped = resolve(config.evaluation.methods)  # before any work
+    classes, skipped = resolve(config.evaluation.methods, joint_views=config.evaluation.joint_views)  # before any work
+    check_joint_views(config)
     check_updater(config.cascade.updater)
     out = Path(out)
     guard_settings(out / "settings.json", {"config": run_settings(config)}, f"{out} holds a run with other settings")
@@ -476,7 +562,7 @@ def crossval(config, out, progress=True, scheduler=None):
     from .plots import ced_plots, sample_figure
 
     write_json(out / "summary.json", result)
-    figures = ced_plots(rows, out, names)
+    figures = ced_plots(rows, out, [n for n in names if n in result])  # a joint method without a full set: none
     panel = [cls.name for cls in classes if cls.in_figure]
     if panel:
         figures.append(sample_figure(model, rows, out / "folds", out / "samples.png", panel))
@@ -487,6 +573,15 @@ def crossval(config, out, progress=True, scheduler=None):
         result, f"Cross-validation: {len(rows)} samples, {config.evaluation.folds} identity-disjoint folds", figures,
         skipped, _method_notes(model, config, names) + _target_notes(summary)))
     return result
+
+
+def check_joint_views(config):
+    """Refuse ``[evaluation] joint_views`` K above ``[data] samples_per_identity``: a set is K test
+    samples of one identity, so no identity would have one."""
+    k, per = config.evaluation.joint_views, config.data.samples_per_identity
+    if k > per:
+        raise ValueError(f"[evaluation] joint_views = {k}: expected at most [data] samples_per_identity ({per}); "
+                         "the joint methods fit sets of that many samples of one test identity")
 
 
 def _target_notes(registration):

@@ -32,9 +32,8 @@ from d3dmm.fit.posefit import projection_jacobian
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.core.mesh import border_vertices, vertex_normals
 from d3dmm.render.renderer import MeshRenderer
-from d3dmm.core.rotation import matrix_to_rotvec
-from d3dmm.optim.gauss_newton import (GaussianPrior, NormalEquations, Residuals, RotationBlock, State, huber_weights,
-                                      iterate)
+from d3dmm.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from d3dmm.optim.gauss_newton import GaussianPrior, NormalEquations, Residuals, State, huber_weights, iterate
 
 SAMPLE_SEED = 7
 
@@ -140,10 +139,43 @@ class MultiFeatureFitter:
         info : dict
             ``seconds``, ``iterations``, the final ``pixel_rms`` and ``albedo``.
         """
+        alpha, poses, info = self.fit_joint([image], alpha, [pose], [landmarks], prior_sigma)
+        return alpha, poses[0], info
+
+    def fit_joint(self, images, alpha, poses, landmarks, prior_sigma=None, correlation=0.0):
+        """Refine one shape and one albedo shared by K images of a face, a pose and a lighting per image.
+
+        The albedo is the face's, so it is shared as the shape is: the appearance space is pinned
+        down by the views together. Each view's terms are :meth:`fit`'s; K = 1 is :meth:`fit`.
+
+        Parameters
+        ----------
+        images : list of (H, W, 3) uint8 RGB, or (H, W) grey
+        alpha : (k,) float, mm
+            The start's shared shape (components past ``shape_components`` are kept).
+        poses : list of WeakPerspectivePose
+            One per image.
+        landmarks : list of (68, 2) float, px (NaN where unknown)
+            One per image.
+        prior_sigma : (j,) float, optional
+            As :meth:`fit`'s.
+        correlation : float in [0, 1]
+            How alike the landmarks' errors are across the views: each view's landmark term is
+            divided by ``1 + (K - 1) correlation`` (:func:`d3dmm.fit.joint.landmark_joint_fit`); the
+            pixels' and edges' errors are the images' own.
+
+        Returns
+        -------
+        alpha : (k,) float, mm
+        poses : list of WeakPerspectivePose
+        info : dict
+            ``seconds``, ``iterations``, ``pixel_rms`` (the views' mean, at the end) and ``albedo``.
+        """
         t0 = time.perf_counter()
-        image = np.asarray(image)
-        if image.ndim == 2:
-            image = np.repeat(image[..., None], 3, axis=2)
+        n_views = len(images)
+        if n_views < 1 or len(poses) != n_views or len(landmarks) != n_views:
+            raise ValueError(f"mff joint fit: expected one pose and one set of landmarks per image, got "
+                             f"{n_views} images, {len(poses)} poses, {len(landmarks)} landmark sets")
         s, model = self.settings, self.model
         ks, kb = self.ks, self.kb
         alpha = np.asarray(alpha, dtype=float).copy()
@@ -153,98 +185,138 @@ class MultiFeatureFitter:
             j = min(len(prior_sigma), ks)
             prior_mean[:j] = a[:j]
             prior_w[:j] = 1.0 / np.asarray(prior_sigma[:j], dtype=float) ** 2
-        n_par = ks + 6 + kb
-        # Step and State.x: (a, log s, rotation vector, t, b), the rotation applied on the left.
-        state = State(np.concatenate([a, [pose.log_scale, 0.0, 0.0, 0.0, pose.tx, pose.ty], np.zeros(kb)]),
-                      pose.rotation.copy())
+        n_par = ks + 6 * n_views + kb
+        # Step and State.x: (a, per view (log s, rotation vector, t), b), each rotation applied on the left.
+        state = State(np.concatenate([a, *([p.log_scale, 0.0, 0.0, 0.0, p.tx, p.ty] for p in poses), np.zeros(kb)]),
+                      np.stack([p.rotation for p in poses]))
         # The priors of the standardised shape (centred on the start where it is trusted) and albedo.
-        prior = GaussianPrior(np.concatenate([prior_w, np.zeros(6), np.ones(kb)]),
-                              np.concatenate([prior_mean, np.zeros(6 + kb)]))
-        landmarks = np.asarray(landmarks, dtype=float)
-        use = model.defined_landmarks
-        use = use[np.isfinite(landmarks[use]).all(axis=1)]
-        basis_full = self.basis  # (n, 3, ks) mm per standard deviation
+        prior = GaussianPrior(np.concatenate([prior_w, np.zeros(6 * n_views), np.ones(kb)]),
+                              np.concatenate([prior_mean, np.zeros(6 * n_views + kb)]))
+        views = []
+        for image, lm in zip(images, landmarks):
+            image = np.asarray(image)
+            if image.ndim == 2:
+                image = np.repeat(image[..., None], 3, axis=2)
+            lm = np.asarray(lm, dtype=float)
+            use = model.defined_landmarks
+            views.append({"image": image, "landmarks": lm, "use": use[np.isfinite(lm[use]).all(axis=1)],
+                          "level": None, "visible": None, "pixel_rms": float("nan"),
+                          "landmark_weight": 1.0 / (1.0 + (n_views - 1) * correlation)})
         rest = model.instance(np.concatenate([np.zeros(ks), alpha[ks:]]))  # mean plus the kept components
+        # Each view's parameters (shape, its pose, albedo) in the joint layout.
+        local = [np.concatenate([np.arange(ks), ks + 6 * v + np.arange(6), ks + 6 * n_views + np.arange(kb)])
+                 for v in range(n_views)]
         iterations = 0
-        pixel_rms = float("nan")
-        level = visible = None
 
         def terms(state):
-            """Pixels, landmarks and outline at ``state`` on the current ``level`` (None: too little visible)."""
-            nonlocal visible, pixel_rms
-            a, log_s, rot, t, b = state.x[:ks], state.x[ks], state.rotation, state.x[ks + 4 : ks + 6], state.x[ks + 6 :]
-            shape = rest + basis_full @ a
-            scale = np.exp(log_s)
-            if visible is None:  # once per level: which sampled vertices the camera sees
-                cam = shape @ rot.T
-                visible = MeshRenderer(cam, model.triangles).visible(tolerance_mm=1.0)[self.sampled]
-            normals = vertex_normals(shape @ rot.T, model.triangles)
-            facing = normals[self.sampled, 2] < -0.1
-            # Normals of the visible side face the camera (-z).
-            vis = np.flatnonzero(visible & facing)
-            if len(vis) < 50:
-                return None
-            vid = self.sampled[vis]
-            x = shape[vid] @ rot.T
-            uv = scale * x[:, :2] + t
-            samp = _bilinear(level.stack, uv * level.scale)  # (m, 9)
-            colour, grad = samp[:, :3], np.stack([samp[:, 3:6], samp[:, 6:9]], axis=2) * level.scale  # per image px
-            albedo = self.albedo_mean[vis] + self.albedo_basis[vis] @ b  # (m, 3)
-            shading_basis = sh_basis(normals[vid])
-            light = _solve_lighting(albedo, shading_basis, colour)  # (9, 3)
-            shading = shading_basis @ light  # (m, 3)
-            r_pix = colour - albedo * shading  # (m, 3)
-            sigma = 1.4826 * np.median(np.abs(r_pix)) + 1e-3
-            w_pix = huber_weights(r_pix, s.huber, sigma) * (s.pixel_weight / sigma**2)
-            pixel_rms = float(np.sqrt(np.mean(r_pix**2)))
-            # d(projection)/d(params), per vertex (m, 2, ks + 6)
-            jg = projection_jacobian(x, scale, rot, basis_full[vid])
-            # pixels: r = I(u) - A S, J = -dr: -dI/du du/dgeo for the geometry, S times the basis for b
-            j_pix = -np.einsum("mcd,mdp->mcp", grad, jg)  # (m, 3, ks + 6)
-            j_alb = self.albedo_basis[vis] * shading[:, :, None]  # (m, 3, kb)
-            jp = np.concatenate([j_pix, j_alb], axis=2).reshape(-1, n_par)
-            out = [Residuals(r_pix.reshape(-1), jp, w_pix.reshape(-1))]
-            # landmarks, the jaw on the current outline
-            ids = self.landmark_ids[use].copy()
-            outline = outline_vertices(self.candidates, shape, rot)
-            for row, i in enumerate(use):
-                if int(i) in outline:
-                    ids[row] = outline[int(i)]
-            xl = shape[ids] @ rot.T
-            r_lm = (landmarks[use] - (scale * xl[:, :2] + t)).reshape(-1)
-            jl = projection_jacobian(xl, scale, rot, basis_full[ids])
-            sigma_lm = s.landmark_sigma_mm * scale
-            jl = np.concatenate([jl, np.zeros((len(ids), 2, kb))], axis=2).reshape(-1, n_par)
-            out.append(NormalEquations(jl.T @ jl / sigma_lm**2, jl.T @ r_lm / sigma_lm**2, r_lm @ r_lm / sigma_lm**2))
-            # the outline against the image's edges: its distance to them, whose target is 0
-            cids = np.array(sorted(outline.values()), dtype=np.int64)  # none on a model without a jaw
-            xc = shape[cids] @ rot.T
-            uc = scale * xc[:, :2] + t
-            d = _bilinear(level.dist, uc * level.scale)  # level px
-            near = d[:, 0] < s.contour_truncate_px
-            if near.any():
-                jc = projection_jacobian(xc[near], scale, rot, basis_full[cids[near]])
-                jc = np.einsum("md,mdp->mp", d[near, 1:] * level.scale, jc)  # level px per param
-                jc = np.concatenate([jc, np.zeros((int(near.sum()), kb))], axis=1)
-                wc = 1.0 / (s.contour_sigma_px ** 2)
-                r_c = -d[near, 0]
-                out.append(NormalEquations(wc * jc.T @ jc, wc * jc.T @ r_c, wc * (r_c @ r_c)))
-            return out
+            """Every view's terms at ``state``, summed into the joint layout (None: a view sees too little)."""
+            shape = rest + self.basis @ state.x[:ks]
+            b = state.x[ks + 6 * n_views :]
+            H, g, cost = np.zeros((n_par, n_par)), np.zeros(n_par), 0.0
+            for v, view in enumerate(views):
+                o = ks + 6 * v
+                out = self._view_terms(view, shape, state.x[o], state.rotation[v], state.x[o + 4 : o + 6], b)
+                if out is None:
+                    return None
+                block = np.ix_(local[v], local[v])
+                for term in out:
+                    h, gv, c = term.normal()
+                    H[block] += h
+                    g[local[v]] += gv
+                    cost += c
+            return NormalEquations(H, g, cost)
+
+        def update(state, step):
+            x = state.x + step
+            rotations = state.rotation.copy()
+            for v in range(n_views):
+                o = ks + 6 * v + 1
+                rotations[v] = rotvec_to_matrix(step[o : o + 3]) @ state.rotation[v]  # left, as RotationBlock
+                x[o : o + 3] = 0.0
+            return State(x, rotations)
 
         for factor, n_iter in zip(s.levels, s.iterations):
-            level = _Level(image, int(factor))
-            visible = None
-            for record in iterate(terms, state, iterations=int(n_iter), rotation=RotationBlock(ks + 1), prior=prior,
-                                  damping=1e-3):
+            for view in views:
+                view["level"], view["visible"] = _Level(view["image"], int(factor)), None
+            for record in iterate(terms, state, iterations=int(n_iter), prior=prior, damping=1e-3, update=update):
                 state = record.state
                 iterations += 1
-        a, log_s, t, b = state.x[:ks], state.x[ks], state.x[ks + 4 : ks + 6], state.x[ks + 6 :]
-        alpha[:ks] = a * self.std
-        out_pose = WeakPerspectivePose(float(log_s), matrix_to_rotvec(state.rotation), float(t[0]), float(t[1]),
-                                       pose.depth_offset)
-        info = {"seconds": time.perf_counter() - t0, "iterations": iterations, "pixel_rms": pixel_rms,
-                "albedo": b.tolist()}
-        return alpha, out_pose, info
+        alpha[:ks] = state.x[:ks] * self.std
+        out_poses = [WeakPerspectivePose(float(state.x[ks + 6 * v]), matrix_to_rotvec(state.rotation[v]),
+                                         float(state.x[ks + 6 * v + 4]), float(state.x[ks + 6 * v + 5]),
+                                         pose.depth_offset) for v, pose in enumerate(poses)]
+        info = {"seconds": time.perf_counter() - t0, "iterations": iterations,
+                "pixel_rms": float(np.mean([view["pixel_rms"] for view in views])),
+                "albedo": state.x[ks + 6 * n_views :].tolist()}
+        return alpha, out_poses, info
+
+    def _view_terms(self, view, shape, log_s, rot, t, b):
+        """One view's pixels, landmarks and outline terms, their Jacobians in the view's layout
+        ``(a (ks), log s, rotation vector, t, b (kb))``; None when too little of the face is visible.
+
+        ``view`` holds the image's current pyramid ``level``, its landmarks and ``use``d rows; its
+        ``visible`` vertices are found once per level, and its ``pixel_rms`` is set.
+        """
+        s, model, ks, kb = self.settings, self.model, self.ks, self.kb
+        n_par = ks + 6 + kb
+        level, landmarks, use = view["level"], view["landmarks"], view["use"]
+        basis_full = self.basis  # (n, 3, ks) mm per standard deviation
+        scale = np.exp(log_s)
+        if view["visible"] is None:  # once per level: which sampled vertices the camera sees
+            cam = shape @ rot.T
+            view["visible"] = MeshRenderer(cam, model.triangles).visible(tolerance_mm=1.0)[self.sampled]
+        normals = vertex_normals(shape @ rot.T, model.triangles)
+        facing = normals[self.sampled, 2] < -0.1
+        # Normals of the visible side face the camera (-z).
+        vis = np.flatnonzero(view["visible"] & facing)
+        if len(vis) < 50:
+            return None
+        vid = self.sampled[vis]
+        x = shape[vid] @ rot.T
+        uv = scale * x[:, :2] + t
+        samp = _bilinear(level.stack, uv * level.scale)  # (m, 9)
+        colour, grad = samp[:, :3], np.stack([samp[:, 3:6], samp[:, 6:9]], axis=2) * level.scale  # per image px
+        albedo = self.albedo_mean[vis] + self.albedo_basis[vis] @ b  # (m, 3)
+        shading_basis = sh_basis(normals[vid])
+        light = _solve_lighting(albedo, shading_basis, colour)  # (9, 3)
+        shading = shading_basis @ light  # (m, 3)
+        r_pix = colour - albedo * shading  # (m, 3)
+        sigma = 1.4826 * np.median(np.abs(r_pix)) + 1e-3
+        w_pix = huber_weights(r_pix, s.huber, sigma) * (s.pixel_weight / sigma**2)
+        view["pixel_rms"] = float(np.sqrt(np.mean(r_pix**2)))
+        # d(projection)/d(params), per vertex (m, 2, ks + 6)
+        jg = projection_jacobian(x, scale, rot, basis_full[vid])
+        # pixels: r = I(u) - A S, J = -dr: -dI/du du/dgeo for the geometry, S times the basis for b
+        j_pix = -np.einsum("mcd,mdp->mcp", grad, jg)  # (m, 3, ks + 6)
+        j_alb = self.albedo_basis[vis] * shading[:, :, None]  # (m, 3, kb)
+        jp = np.concatenate([j_pix, j_alb], axis=2).reshape(-1, n_par)
+        out = [Residuals(r_pix.reshape(-1), jp, w_pix.reshape(-1))]
+        # landmarks, the jaw on the current outline
+        ids = self.landmark_ids[use].copy()
+        outline = outline_vertices(self.candidates, shape, rot)
+        for row, i in enumerate(use):
+            if int(i) in outline:
+                ids[row] = outline[int(i)]
+        xl = shape[ids] @ rot.T
+        r_lm = (landmarks[use] - (scale * xl[:, :2] + t)).reshape(-1)
+        jl = projection_jacobian(xl, scale, rot, basis_full[ids])
+        sigma_lm = s.landmark_sigma_mm * scale / np.sqrt(view["landmark_weight"])
+        jl = np.concatenate([jl, np.zeros((len(ids), 2, kb))], axis=2).reshape(-1, n_par)
+        out.append(NormalEquations(jl.T @ jl / sigma_lm**2, jl.T @ r_lm / sigma_lm**2, r_lm @ r_lm / sigma_lm**2))
+        # the outline against the image's edges: its distance to them, whose target is 0
+        cids = np.array(sorted(outline.values()), dtype=np.int64)  # none on a model without a jaw
+        xc = shape[cids] @ rot.T
+        uc = scale * xc[:, :2] + t
+        d = _bilinear(level.dist, uc * level.scale)  # level px
+        near = d[:, 0] < s.contour_truncate_px
+        if near.any():
+            jc = projection_jacobian(xc[near], scale, rot, basis_full[cids[near]])
+            jc = np.einsum("md,mdp->mp", d[near, 1:] * level.scale, jc)  # level px per param
+            jc = np.concatenate([jc, np.zeros((int(near.sum()), kb))], axis=1)
+            wc = 1.0 / (s.contour_sigma_px ** 2)
+            r_c = -d[near, 0]
+            out.append(NormalEquations(wc * jc.T @ jc, wc * jc.T @ r_c, wc * (r_c @ r_c)))
+        return out
 
 
 def _solve_lighting(albedo, shading_basis, colour, ridge=1e-4):

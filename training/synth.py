@@ -11,7 +11,7 @@ and a rerun keeps what is already written (resume after a kill).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from d3dmm.io.sample import Sample, load_sample, save_sample
 from d3dmm.workers import worker_task
 
 from .annotation import annotate, annotator_offsets
-from .config import DataConfig
+from .config import DataConfig, data_settings
 from .defects import add_depth_noise, defect_flags
 from .faces import IdentitySource
 from .scene import clutter, compose, random_light
@@ -55,7 +55,8 @@ def make_sample(model, identities, data, index, view=None):
     index : int
     view : (yaw_deg, pitch_deg), optional
         The head's yaw and pitch instead of random ones (roll 0): a view plan's (every other
-        draw of the sample is as without it).
+        draw of the sample is as without it). Default: ``data.views``' view of the sample
+        (the identity's sample ``j`` takes view ``j % V``), or random without a plan.
 
     Returns
     -------
@@ -68,6 +69,8 @@ def make_sample(model, identities, data, index, view=None):
     ppm = data.pixels_per_mm * (1.0 + data.scale_jitter * rng.uniform(-1, 1))
     angles = [rng.uniform(-data.yaw_deg, data.yaw_deg), rng.uniform(-data.pitch_deg, data.pitch_deg),
               rng.uniform(-data.roll_deg, data.roll_deg)]
+    if view is None and data.views:
+        view = data.views[index % data.samples_per_identity % len(data.views)]
     if view is not None:
         angles = [float(view[0]), float(view[1]), 0.0]
     pose = WeakPerspectivePose.from_euler(
@@ -271,7 +274,7 @@ def synthesize(config, out, n_jobs=1, previews=None, model=None, model_source="b
     previews = data.previews if previews is None else previews
     manifest_path = out / "manifest.json"
     n_samples = data.identities * data.samples_per_identity
-    data_dict = asdict(data)
+    data_dict = data_settings(data)
     if manifest_path.exists():
         old = read_json(manifest_path, "manifest")
         if not isinstance(old, dict) or old.get("data") != data_dict:

@@ -29,7 +29,8 @@ def _view_points(model, landmarks):
     return use, lm[use]
 
 
-def landmark_joint_fit(model, landmarks, sigma_mm=2.0, n_components=None, iterations=10, contour=None):
+def landmark_joint_fit(model, landmarks, sigma_mm=2.0, n_components=None, iterations=10, contour=None, lam=None,
+                       correlation=0.0):
     """One shape and a pose per view from the views' 2D landmarks.
 
     Parameters
@@ -44,6 +45,15 @@ def landmark_joint_fit(model, landmarks, sigma_mm=2.0, n_components=None, iterat
     iterations : int
     contour : dict of int -> (c,) int, optional
         Outline candidates (:func:`d3dmm.core.contour.contour_candidates`): the jaw follows each view's outline.
+    lam : float, px^2, optional
+        The landmark noise variance in every view instead (the weight ``1 / lam``, as
+        :func:`d3dmm.fit.landmark_fit.landmark_linear_fit`'s ``lam``).
+    correlation : float in [0, 1]
+        The correlation of a landmark's errors across the views (a detector or annotator errs
+        alike on one face): each view's weight is divided by ``1 + (K - 1) correlation``, so K
+        views weigh as ``K / (1 + (K - 1) correlation)`` independent ones (their effective number)
+        and the shape's prior keeps its weight against errors that do not average out. 0: the
+        views' errors are independent.
 
     Returns
     -------
@@ -52,6 +62,9 @@ def landmark_joint_fit(model, landmarks, sigma_mm=2.0, n_components=None, iterat
     """
     if len(landmarks) < 1:
         raise ValueError("joint fit: expected at least one view's landmarks")
+    if not 0.0 <= correlation <= 1.0:
+        raise ValueError(f"joint fit: correlation: expected a value in [0, 1], got {correlation}")
+    shared = 1.0 + (len(landmarks) - 1) * correlation
     k = model.n_components if n_components is None else min(n_components, model.n_components)
     views = []
     for lm in landmarks:
@@ -59,7 +72,8 @@ def landmark_joint_fit(model, landmarks, sigma_mm=2.0, n_components=None, iterat
         sub = model.landmark_submodel(use, k)
         pose = fit_pose(sub.mean, target)
         views.append({"use": use, "target": target, "mean": sub.mean.copy(), "basis": sub.basis.reshape(len(use), 3, k),
-                      "pose": pose, "weight": 1.0 / (sigma_mm * pose.scale) ** 2})
+                      "pose": pose,
+                      "weight": 1.0 / (shared * (lam if lam is not None else (sigma_mm * pose.scale) ** 2))})
     if contour is not None:
         from d3dmm.core.contour import outline_vertices
 
@@ -123,9 +137,17 @@ def landmark_joint_fit(model, landmarks, sigma_mm=2.0, n_components=None, iterat
 # error does not average out, and 40 components fit it (synthetic 3-view sets, 6 identities:
 # depth RMSE of the pooled landmark fit 3.35 mm with 20, 5.48 mm with 40; single views 6.2 and 6.5).
 JOINT_START_COMPONENTS = 20
+# How alike a landmark's errors are across the views of one face (landmark_joint_fit's correlation):
+# a detector or annotator errs alike on one face, and with independent views the joint start weighs
+# K views' errors K times and fits what does not average out. Chosen on synthetic 5-view sets of
+# data seeds 11 and 17 (not the benchmark's 5), depth RMSE of ours_joint K = 3 / K = 5: 0: 4.44 / 4.53
+# and 3.63 / 3.71 mm (K = 5 the worse); 0.75 (seed 17): 3.30 / 3.17; 1: 3.95 / 3.86 and 3.23 / 3.10
+# (single views 4.79 and 4.36). 1: the K views' landmarks weigh as one view's, combined across poses.
+VIEW_ERROR_CORRELATION = 1.0
 
 
-def cascade_joint(fitter, images, landmarks, stages=None, start_components=JOINT_START_COMPONENTS):
+def cascade_joint(fitter, images, landmarks, stages=None, start_components=JOINT_START_COMPONENTS,
+                  correlation=VIEW_ERROR_CORRELATION):
     """The fitter's cascade on K views of one face: one shape, a pose per view.
 
     Parameters
@@ -137,6 +159,8 @@ def cascade_joint(fitter, images, landmarks, stages=None, start_components=JOINT
         The cascade's first stages to run (default all).
     start_components : int
         Shape components of the joint landmark start (the cascade's others start at 0).
+    correlation : float in [0, 1]
+        The landmark errors' correlation across views in the joint start (:func:`landmark_joint_fit`).
 
     Returns
     -------
@@ -153,7 +177,7 @@ def cascade_joint(fitter, images, landmarks, stages=None, start_components=JOINT
 
         contour = contour_candidates(model)
     alpha, poses = landmark_joint_fit(model, landmarks, fitter.start.sigma_mm, min(start_components, c.n_shape),
-                                      contour=contour)
+                                      contour=contour, correlation=correlation)
     alpha_std = alpha[: c.n_shape] / model.std[: c.n_shape]
     constants = fitter._constants
     views = []

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from d3dmm.track.lowrank import OutputSubset
+
 
 class OnlineRidge:
     """Ridge regression without bias, ``y ~ z @ coef``, updated one sample at a time.
@@ -109,7 +111,7 @@ class AdaptiveStage:
 
     def masked(self, keep):
         """The same stage (sharing its ridge) updating only the outputs ``keep``."""
-        return AdaptiveStage(self.base.masked(keep), self.n_shape, self.n_landmarks, self.channels, keep=keep,
+        return AdaptiveStage(OutputSubset(self.base, keep), self.n_shape, self.n_landmarks, self.channels, keep=keep,
                              ridge=self.ridge)
 
     def learn(self, x, target):

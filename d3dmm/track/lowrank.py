@@ -1,4 +1,5 @@
-"""Stages compressed for tracking: a linear stage's weights by their truncated SVD.
+"""Stages compressed for tracking: a linear stage's weights by their truncated SVD, and a stage
+narrowed to the outputs it updates (:class:`OutputSubset`).
 
 A landmark-detector stage maps ~10^4 HOG features to 136 updates through a dense matrix of
 10 MB (double); read from memory four times a frame it is most of a tracked frame's time. Its
@@ -40,3 +41,35 @@ class LowRankRegressor:
 
     def masked(self, keep):
         return LowRankRegressor(self.u, np.where(keep, self.sv, 0.0), np.where(keep, self.b, 0.0))
+
+
+class OutputSubset:
+    """A linear stage computing only some of its outputs (the others' update is 0).
+
+    ``LinearRegressor.masked`` zeroes the other columns but still multiplies by all of them; a
+    pose-only stage of the cascade needs 6 of its ``n_shape + 6`` columns, so this one keeps those
+    alone: a seventh of the bytes read per frame, the same updates.
+
+    Parameters
+    ----------
+    stage : LinearRegressor or LowRankRegressor
+    keep : (m,) bool
+        The outputs computed.
+    """
+
+    def __init__(self, stage, keep):
+        self.keep = np.asarray(keep, bool)
+        self.n_outputs = len(self.keep)
+        if hasattr(stage, "u"):  # low rank: only its right factor narrows
+            self.u, self.w = stage.u, np.ascontiguousarray(stage.sv[:, self.keep])
+        else:
+            self.u, self.w = None, np.ascontiguousarray(np.asarray(stage.w)[:, self.keep])
+        self.b = np.asarray(stage.b, float)[self.keep]
+
+    def predict(self, x):
+        x = np.asarray(x)
+        if self.u is not None:
+            x = x.astype(np.float32, copy=False) @ self.u
+        out = np.zeros(x.shape[:-1] + (self.n_outputs,))
+        out[..., self.keep] = x.astype(self.w.dtype, copy=False) @ self.w + self.b
+        return out

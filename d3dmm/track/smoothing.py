@@ -29,6 +29,12 @@ class PoseFilter:
         self._x = None
         self._v = None
 
+    def extrapolate(self, pose):
+        """``pose`` moved by the filter's current velocity (one frame ahead); ``pose`` itself before any motion is known."""
+        if self._v is None:
+            return pose
+        return WeakPerspectivePose.from_vector(pose.vector + self._v, pose.depth_offset)
+
     def update(self, pose):
         """The filtered pose after observing ``pose`` (a WeakPerspectivePose)."""
         z = pose.vector

@@ -5,7 +5,8 @@ frame's fitted landmarks (no face detection; its stages as rank-48 truncations,
 :mod:`d3dmm.track.lowrank`); the cascade then starts
 from those landmarks (its landmark fit while the identity is still being learned, the settled
 shape posed on them after) and runs every stage through :meth:`d3dmm.fit.fitter.Fitter.fit_from`
--- pose-only stages once the identity has settled (:class:`d3dmm.track.identity.RunningIdentity`).
+-- pose-only stages once the identity has settled (:class:`d3dmm.track.identity.RunningIdentity`),
+computing their 6 pose outputs alone (:class:`d3dmm.track.lowrank.OutputSubset`).
 The learned failure check (:class:`d3dmm.track.failure.FailureCheck`) reads the fit's own features;
 when it fails, the face detector (:func:`redetector`) runs and the fit starts again from its box, and
 when that finds no face either (or the check refuses that fit too), the frame is ``lost``. The pose
@@ -29,7 +30,9 @@ from d3dmm.fit.canonical import box_frame, landmark_box
 from d3dmm.fit.cascade import to_canonical_pose
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.optim import descent
+from d3dmm.track.adapt import AdaptiveStage
 from d3dmm.track.identity import RunningIdentity
+from d3dmm.track.lowrank import OutputSubset
 from d3dmm.track.smoothing import PoseFilter
 
 STATUSES = ("tracked", "redetected", "lost")
@@ -54,6 +57,10 @@ class FrameFit:
         The fitted model's landmarks (their vertices projected; NaN when lost).
     failure_probability : float
     features : (len(FEATURES),) float
+    settled : bool
+        The identity had settled after this frame.
+    detector_steps : list of float or None
+        The landmark detector's step per stage (of its face size) on this frame, or the last run's.
     """
 
     index: int
@@ -65,6 +72,7 @@ class FrameFit:
     failure_probability: float = float("nan")
     features: np.ndarray | None = None
     settled: bool = False
+    detector_steps: list | None = None
 
 
 def detected_box(fitter, face_detector, image):
@@ -115,11 +123,21 @@ class Tracker:
         For the adaptation's perturbations.
     face_detector : object, optional
         What re-detects (``detect(image) -> faces``); default :func:`redetector`.
+    detect_every : int
+        Once the identity has settled, the landmark detector runs on one tracked frame in this
+        many; on the others the cascade's pose-only stages start from the last frame's pose moved
+        by the filter's velocity, their residual features anchored on its own projected landmarks
+        (the failure check reading the last detector run's steps). 1: every frame (the default:
+        with 2 the angles' error rose by an eighth to a quarter on the synthetic videos).
     """
 
     def __init__(self, fitter, check=None, adapt=False, detector_stages=None, smooth=None, identity=None,
                  adapt_samples=1, seed=0, detector_rank=DETECTOR_RANK,
-                 face_detector=None):
+                 face_detector=None, detect_every=1):
+        if not 1 <= int(detect_every) <= 100:
+            raise ValueError(f"detect_every: expected 1 to 100 frames, got {detect_every}")
+        self.detect_every = int(detect_every)
+        self._since_detector = 0
         self.fitter = fitter
         self.check = check
         self.model = fitter.model
@@ -143,13 +161,13 @@ class Tracker:
         self.adaptive = None
         self._fitter = fitter
         if adapt:
-            from d3dmm.track.adapt import AdaptiveStage
-
             self.adaptive = AdaptiveStage(c.stages[-1], c.n_shape, len(c.landmarks), c.features.channels)
             self._fitter = self._with_stages(fitter, [*c.stages[:-1], self.adaptive])
         keep = np.zeros(c.n_shape + 6, bool)
         keep[c.n_shape:] = True
-        self._pose_only = self._with_stages(self._fitter, [s.masked(keep) for s in self._fitter.cascade.stages])
+        # Pose-only stages computing their 6 pose columns alone (OutputSubset), adaptive ones masked.
+        self._pose_only = self._with_stages(self._fitter, [s.masked(keep) if isinstance(s, AdaptiveStage) else
+                                                           OutputSubset(s, keep) for s in self._fitter.cascade.stages])
         self._rng = np.random.default_rng(seed)
         self.adapt_samples = int(adapt_samples)
         self.previous = None  # the last FrameFit that found the face
@@ -168,7 +186,14 @@ class Tracker:
         fit = None
         if self.previous is not None:
             try:
-                fit = self._fit(index, image, *self._follow(image), "tracked")
+                if self._skips_detector():
+                    self._since_detector += 1
+                    p = self.previous
+                    fit = self._fit(index, image, None, p.detector_steps, "tracked",
+                                    start=self.smooth.extrapolate(p.raw_pose))
+                else:
+                    self._since_detector = 0
+                    fit = self._fit(index, image, *self._follow(image), "tracked")
             except ValueError:  # the start left the image, too few landmarks on it
                 fit = None
             if fit is not None and self.check is not None and self.check.failed(fit.features):
@@ -189,6 +214,11 @@ class Tracker:
         fit.settled = self.identity.settled
         self.previous = fit
         return fit
+
+    def _skips_detector(self):
+        """Whether this frame starts from the last one's fit instead of the landmark detector's."""
+        return (self.detect_every > 1 and self.identity.settled and self.previous.status == "tracked"
+                and self.previous.detector_steps is not None and self._since_detector < self.detect_every - 1)
 
     def _follow(self, image):
         """The landmark detector in the box of the previous frame's landmarks: ``(landmarks, steps)``."""
@@ -227,24 +257,30 @@ class Tracker:
             return FrameFit(index, "lost", failure_probability=fit.failure_probability, features=fit.features)
         return fit
 
-    def _fit(self, index, image, landmarks, detector_steps, status):
-        """The cascade from the detected landmarks (pose-only once the identity settled)."""
+    def _fit(self, index, image, landmarks, detector_steps, status, start=None):
+        """The cascade from the detected landmarks (pose-only once the identity settled), or from
+        ``start`` (a pose) with ``landmarks`` its anchor (None: its own projected landmarks)."""
         f = self.fitter
         model = self.model
         if self.identity.settled:
             alpha_std = self.identity.mean
-            points = self._outline_points(alpha_std)
-            rows = np.isfinite(landmarks[self._defined]).all(axis=1)
-            pose = fit_pose(points[rows], landmarks[self._defined][rows])
+            if start is not None:
+                pose = start
+            else:
+                points = self._outline_points(alpha_std)
+                rows = np.isfinite(landmarks[self._defined]).all(axis=1)
+                pose = fit_pose(points[rows], landmarks[self._defined][rows])
             result = self._pose_only.fit_from(image, alpha_std * model.std[: self.n_shape], pose, landmarks)
         else:
             alpha_std, pose = f.initial_estimate(landmarks)
             result = self._fitter.fit_from(image, alpha_std * model.std[: self.n_shape], pose, landmarks)
         alpha_std = result.alpha[: self.n_shape] / model.std[: self.n_shape]
+        landmarks = result.initial_landmarks
         fitted = np.full((68, 2), np.nan)
         fitted[self._defined] = result.pose.project(self._shape(alpha_std))
         features = self._features(landmarks, fitted, detector_steps, result, image.shape)
-        fit = FrameFit(index, status, raw_pose=result.pose, alpha_std=alpha_std, landmarks=fitted, features=features)
+        fit = FrameFit(index, status, raw_pose=result.pose, alpha_std=alpha_std, landmarks=fitted, features=features,
+                       detector_steps=detector_steps)
         if self.check is not None:
             fit.failure_probability = float(self.check.probability(features))
         fit._result = result

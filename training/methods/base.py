@@ -87,6 +87,9 @@ class FittingMethod:
         Its error is split into shape and pose on synthetic ground truth (two renders more).
     slow : bool
         Slow per fit: the evaluation scores it on ``[evaluation] slow_subset`` test samples only.
+    joint : bool
+        Fits K images of one face together (:class:`d3dmm.training.methods.joint.JointMethod`):
+        scored only with ``[evaluation] joint_views`` K >= 2.
     """
 
     name = ""
@@ -95,6 +98,7 @@ class FittingMethod:
     in_figure = False
     split_error = False
     slow = False
+    joint = False
 
     def __init__(self, model, config):
         self.model = model

@@ -2,7 +2,8 @@
 
 ``mff`` starts from the contour-aware landmark fit, as the Multi-Features Framework starts
 from landmarks; ``ours+mff`` starts from the cascade's result, the classic use of a
-discriminative initialiser. Both are slow per fit, so the evaluation scores them on a fixed
+discriminative initialiser; ``mff_joint`` refines K views of one face together, one shape and
+one albedo for all (the appearance identified from the views), from the joint landmark fit. Both are slow per fit, so the evaluation scores them on a fixed
 subset of the test samples (``[evaluation] slow_subset``).
 """
 
@@ -11,9 +12,11 @@ from __future__ import annotations
 import numpy as np
 
 from d3dmm.core.contour import contour_candidates
+from d3dmm.fit.joint import VIEW_ERROR_CORRELATION, landmark_joint_fit
 from d3dmm.fit.landmark_fit import landmark_linear_fit, mean_shape_fit
 
 from .base import FittingMethod
+from .joint import JointMethod
 from .ours import CascadeMethod
 
 
@@ -81,3 +84,30 @@ class CascadeMffMethod(MffMethod):
             return None
         # At most the model's own spread; at least 1e-3, so the precision stays finite.
         return np.clip(np.asarray(rms[: fitter.cascade.n_shape], dtype=float), 1e-3, 1.0)
+
+
+class MffJointMethod(JointMethod):
+    """The refinement of K views of one face together: one shape and one albedo, a pose and a
+    lighting per view (:meth:`d3dmm.training.mff.MultiFeatureFitter.fit_joint`), from the joint
+    contour-aware landmark fit with ``mff``'s 2 mm landmark noise (``mff`` itself for K = 1); the
+    views' landmarks weigh as one view's (:data:`d3dmm.fit.joint.VIEW_ERROR_CORRELATION`), their
+    pixels each as their own."""
+
+    name = "mff_joint"
+    label = "MFF, joint (shared shape and albedo)"
+    slow = True
+    split_error = True
+
+    def __init__(self, model, config):
+        super().__init__(model, config)
+        from ..mff import MultiFeatureFitter
+
+        self.fitter = MultiFeatureFitter(model, config.mff)
+        self.candidates = contour_candidates(model)
+
+    def fit_images(self, images, starts):
+        landmarks = [s.landmarks for s in starts]
+        alpha, poses = landmark_joint_fit(self.model, landmarks, sigma_mm=2.0, contour=self.candidates,
+                                          correlation=VIEW_ERROR_CORRELATION)
+        alpha, poses, _ = self.fitter.fit_joint(images, alpha, poses, landmarks, correlation=VIEW_ERROR_CORRELATION)
+        return [self.result(alpha, pose, start) for pose, start in zip(poses, starts)]

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from .base import RegularisedMethod
 from .eos import EosMethod
+from .joint import CascadeJointMethod, LandmarkJointMethod
 from .landmark import LandmarkMethod
 from .landmark_contour import LandmarkContourMethod
 from .mean_shape import MeanShapeMethod
-from .mff import CascadeMffMethod, MffMethod
+from .mff import CascadeMffMethod, MffJointMethod, MffMethod
 from .ours import CascadeMethod
 from .targets import TargetsMethod
 
@@ -23,7 +24,8 @@ REGIONS = ("face", "facial_component")
 REFERENCE = "landmark"
 
 REGISTRY = {cls.name: cls for cls in (CascadeMethod, CascadeMffMethod, LandmarkMethod, LandmarkContourMethod,
-                                      MffMethod, EosMethod, MeanShapeMethod, TargetsMethod)}
+                                      MffMethod, EosMethod, MeanShapeMethod, TargetsMethod, CascadeJointMethod,
+                                      LandmarkJointMethod, MffJointMethod)}
 
 
 def label(name):
@@ -52,15 +54,18 @@ def regularised_methods(names):
             and REGISTRY[n].unavailable() is None]
 
 
-def resolve(names, have_targets=True, where="[evaluation] methods"):
+def resolve(names, have_targets=True, where="[evaluation] methods", joint_views=1):
     """The method classes to score, and those skipped with why.
 
     Parameters
     ----------
     names : list of str
-        Empty: every registered method that can run here.
+        Empty: every registered method that can run here (the joint ones only with
+        ``joint_views`` >= 2, and then not listed as skipped without: the runs of before).
     have_targets : bool
         Whether registration targets exist (a method with ``needs_target`` needs them).
+    joint_views : int
+        ``[evaluation] joint_views``: the views a joint method (``joint``) fits together.
 
     Returns
     -------
@@ -71,18 +76,24 @@ def resolve(names, have_targets=True, where="[evaluation] methods"):
     Raises
     ------
     ValueError
-        For an unknown or repeated name, or a named method that cannot run here.
+        For an unknown or repeated name, or a named method that cannot run here (a joint
+        one with ``joint_views`` 1).
     """
     skipped = {}
 
     def reason(cls):
         if cls.needs_target and not have_targets:
             return "no registration targets were given"
+        if cls.joint and joint_views < 2:
+            return ("it fits several views of one face together: set [evaluation] joint_views to 2 or more "
+                    f"(it is {joint_views})")
         return cls.unavailable()
 
     if not names:
         classes = []
         for name, cls in REGISTRY.items():
+            if cls.joint and joint_views < 2:
+                continue
             why = reason(cls)
             if why is None:
                 classes.append(cls)
