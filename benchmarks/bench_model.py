@@ -19,6 +19,10 @@ training/model_measures.py), errors as mean per-vertex distances in mm:
 3. Appearance: per-vertex colours read from the renders (shape-free: indexed by vertex, as
    an AAM's shape-normalised texture), self-occluded vertices missing and 20% more hidden
    by random patches; reconstruction RMSE (8-bit levels) of the occluded colours.
+4. The loop closed (full mode only; training.model_loop): a model learnt by ``ppca`` (40
+   components) from 400 registered scans (typical defects, annotated landmarks), then
+   configs/quick.toml's cross-validation once with the built-in model and once with the
+   learnt one (same identity indices and folds): target floor and ours / landmark of each.
 
 Prints one JSON line (keys in README.md); ``--plots DIR`` also draws the figures.
 """
@@ -55,6 +59,9 @@ OCCLUDED_FRACTION = 0.2
 DETAIL_MM = 0.45
 # EM settings of the missing-value fits: the generalisation moved by under 0.01 mm beyond them here.
 EM = {"max_iter": 60, "tol": 1e-3}
+ROOT = Path(__file__).resolve().parents[1]
+LOOP_SCANS = 400
+LOOP_COMPONENTS = 40
 
 
 def pca_fit(data, k, seed=0):
@@ -63,17 +70,23 @@ def pca_fit(data, k, seed=0):
     return {kk: model for kk in k}
 
 
-def fit_all(train, observed, ks, seed=0):
-    """Per method, per number of components, the fitted model: PCA's first k components are
-    its k-component model; a probabilistic model is fitted for each k."""
+def mean_filled(train, observed):
+    """``train`` (m, 3n) with its unobserved vertices ((m, n) False) set to the mean of their observations."""
     filled = train.copy()
     full = np.repeat(observed, 3, axis=1)
     mean = np.where(full, train, 0.0).sum(axis=0) / full.sum(axis=0)
     filled[~full] = np.broadcast_to(mean, train.shape)[~full]
-    models = {"pca_mean_filled": pca_fit(filled, ks, seed)}
+    return filled
+
+
+def fit_all(train, observed, ks, seed=0, observed_at=None):
+    """Per method, per number of components, the fitted model: PCA's first k components are
+    its k-component model; a probabilistic model is fitted for each k, on ``observed_at(k)``
+    (default ``observed``)."""
+    models = {"pca_mean_filled": pca_fit(mean_filled(train, observed), ks, seed)}
     for method in ("ppca", "bppca"):
-        models[method] = {k: PPCA(k, method=method, group=3, random_state=seed, progress=True, **EM).fit(train, observed)
-                          for k in ks}
+        models[method] = {k: PPCA(k, method=method, group=3, random_state=seed, progress=True, **EM).fit(
+            train, observed if observed_at is None else observed_at(k)) for k in ks}
     return models
 
 
@@ -167,12 +180,25 @@ def registered(model, rows, n_train, rng):
     ks = tuple(min(k, n_train - 1) for k in COMPONENTS)
     models = {"pca_complete": pca_fit(truth[:n_train], ks),
               "pca_registered_fill": pca_fit(X[:n_train], ks)}
-    train_observed, rare = learnable(observed[:n_train])  # as d3dmm model --targets does
-    models.update(fit_all(X[:n_train], train_observed, ks))
+    # As d3dmm model --targets does: a vertex seen in fewer than max(3, K + 1) training scans keeps its
+    # registered positions. The mean-filled baseline fills every hole of a vertex seen in 3 or more by
+    # the mean; its twin "_rare_registered" keeps the registered positions where ppca does.
+    train_observed = learnable(observed[:n_train])[0]
+    models.update(fit_all(X[:n_train], train_observed, ks, observed_at=lambda k: learnable(observed[:n_train], k)[0]))
+    models["pca_mean_filled_rare_registered"] = {
+        k: pca_fit(mean_filled(X[:n_train], learnable(observed[:n_train], k)[0]), (k,))[k] for k in ks}
     # Reconstructed from the registered templates' observed vertices, scored against the truth.
     result = measures(models, truth[n_train:], observed[n_train:], truth[:n_train], rng, inputs=X[n_train:])
     result["observed_fraction"] = float(observed.mean())
-    result["vertices_kept_registered"] = int(rare.sum())
+    result["vertices_kept_registered"] = {str(k): int(learnable(observed[:n_train], k)[1].sum()) for k in ks}
+    # Why the registration's holes are harder than simulated patches: the registration's own error
+    # at the vertices it observed and at those it filled, and how concentrated the holes are.
+    error = np.linalg.norm((X - truth).reshape(len(X), -1, 3), axis=2)
+    result["registration_error_observed_mm"] = float(error[observed].mean())
+    result["registration_error_filled_mm"] = float(error[~observed].mean())
+    # Vertices seen in fewer training scans than a 20-component row has parameters (K + 1): maximum
+    # likelihood cannot determine their rows; only a prior (bppca) or their registered fill can.
+    result["vertices_underdetermined_at_20"] = int(np.count_nonzero(observed[:n_train].sum(axis=0) <= ks[1]))
     result["em_iterations"] = iterations(models)
     result["bppca_components"] = kept(models)
     return result
@@ -278,8 +304,13 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="smaller sets (within 15 minutes)")
     parser.add_argument("--full", action="store_true",
-                        help="also close the loop: a model from 400 registered scans used to synthesise, register "
-                             "and cross-validate (not implemented yet)")
+                        help="full mode (the default without --quick): the larger sets, and the loop closed: a model "
+                             "by ppca from 400 registered scans used to synthesise, register and cross-validate "
+                             "(configs/quick.toml), beside the built-in model; resumes in --work")
+    parser.add_argument("--loop-only", dest="loop_only", action="store_true",
+                        help="only the closed loop (full mode's last part)")
+    parser.add_argument("--loop-scans", dest="loop_scans", type=int, default=LOOP_SCANS, metavar="N",
+                        help=f"registered scans the closed loop's model learns from (default {LOOP_SCANS})")
     parser.add_argument("--plots", metavar="DIR", help="write the figures there")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--appearance-only", dest="appearance_only", metavar="SCANS",
@@ -287,12 +318,16 @@ def main():
     parser.add_argument("--work", metavar="DIR", help="keep the synthetic and registered scans there (reruns reuse "
                                                      "them; default a temporary directory)")
     parser.add_argument("--sizes", metavar="TRAIN,TEST,SCANS",
-                        help="training faces, unseen faces, registered scans (default 200,50,64 quick, 400,100,200)")
+                        help="training faces, unseen faces, registered scans (default 200,50,96 quick, 400,100,200)")
     args = parser.parse_args()
-    if args.full:
-        sys.exit("bench_model.py --full: the closed loop (400 registered scans -> model -> synth/register/crossval) "
-                 "is not implemented yet")
+    if args.quick and (args.full or args.loop_only):
+        sys.exit("bench_model.py: --quick has no closed loop (--full, --loop-only)")
     start = time.perf_counter()
+    if args.loop_only:
+        loop = closed_loop_part(args.work, args.loop_scans)
+        print(json.dumps({"closed_loop": loop, "seconds": time.perf_counter() - start,
+                          "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}), flush=True)
+        return
     if args.appearance_only:
         n_scans = int(args.appearance_only)
         with threadpool_limits(limits=1):
@@ -304,7 +339,10 @@ def main():
             appearance_figure(figure, app, Path(args.plots) / "appearance_occluded.png")
         print(json.dumps({"appearance_rmse": app, "seconds": time.perf_counter() - start}))
         return
-    n_train, n_test, n_scans = (200, 50, 64) if args.quick else (400, 100, 200)
+    # Registered scans: 3/4 train, 1/4 unseen. Quick mode's 96 (72 training scans): with 48, a 20-component
+    # model leaves about 1000 vertices seen in fewer than K + 1 scans and even complete-data PCA is
+    # data-starved; 128 closed more of the gap (96% against 83%) but took 16.5 minutes on the shared machine.
+    n_train, n_test, n_scans = (200, 50, 96) if args.quick else (400, 100, 200)
     if args.sizes:
         n_train, n_test, n_scans = (int(v) for v in args.sizes.split(","))
     model = builtin_model()
@@ -321,6 +359,7 @@ def main():
         reg = registered(model, rows, n_reg_train, rng)
         print("registered:", json.dumps(reg["generalisation_mm"]), file=sys.stderr)
         app, app_figure = appearance(model, rows, n_reg_train, np.random.default_rng(args.seed + 1))
+    loop = None if args.quick else closed_loop_part(args.work, args.loop_scans)
     out = {
         "generalisation_mm": sim["generalisation_mm"],
         "generalisation_mm_registered": reg["generalisation_mm"],
@@ -334,12 +373,18 @@ def main():
         "registered_scans": len(rows), "registered_train": n_reg_train,
         "registered_observed_fraction": reg["observed_fraction"],
         "registered_vertices_kept_registered": reg["vertices_kept_registered"],
+        **{f"registered_{k}": reg[k] for k in ("registration_error_observed_mm", "registration_error_filled_mm",
+                                               "vertices_underdetermined_at_20")},
         "specificity_mm_registered": reg["specificity_mm"],
         "n_train": n_train, "n_test": n_test,
         "ppca_vs_complete_20": ratio(sim["generalisation_mm"]),
         "ppca_gap_closed_20": gap(sim["generalisation_mm"]),
         "ppca_gap_closed_20_registered": gap(reg["generalisation_mm"]),
+        "ppca_gap_closed_20_registered_rare_registered": gap(reg["generalisation_mm"],
+                                                             "pca_mean_filled_rare_registered"),
+        "bppca_gap_closed_20_registered": gap(reg["generalisation_mm"], method="bppca"),
         "ppca_vs_complete_20_registered": ratio(reg["generalisation_mm"]),
+        **({"closed_loop": loop} if loop else {}),
         "seconds": time.perf_counter() - start,
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
@@ -350,14 +395,28 @@ def main():
         appearance_figure(app_figure, app, Path(args.plots) / "appearance_occluded.png")
 
 
+def closed_loop_part(work, scans):
+    """The loop closed (full mode): configs/quick.toml's cross-validation with the built-in model and with
+    a model learnt by ppca (40 components, the ``EM`` settings) from ``scans`` registered scans; resumes in
+    ``work/loop``."""
+    from d3dmm.training.config import load_config
+    from d3dmm.training.model_loop import closed_loop
+
+    config = load_config(ROOT / "configs" / "quick.toml")
+    if work:
+        return closed_loop(config, Path(work) / "loop", scans=scans, components=LOOP_COMPONENTS, **EM)
+    with tempfile.TemporaryDirectory() as tmp:
+        return closed_loop(config, Path(tmp) / "loop", scans=scans, components=LOOP_COMPONENTS, **EM)
+
+
 def ratio(g):
     """ppca's generalisation over that of PCA of the complete faces (20 components)."""
     return g["ppca"].get("20", float("nan")) / g["pca_complete"].get("20", float("nan"))
 
 
-def gap(g):
-    """The fraction of the mean-filled model's excess over the complete one that ppca removes (20 components)."""
-    c, f, p = (g[name].get("20", float("nan")) for name in ("pca_complete", "pca_mean_filled", "ppca"))
+def gap(g, filled="pca_mean_filled", method="ppca"):
+    """The fraction of the mean-filled model's excess over the complete one that ``method`` removes (20 components)."""
+    c, f, p = (g[name].get("20", float("nan")) for name in ("pca_complete", filled, method))
     return (f - p) / (f - c) if f != c else float("nan")
 
 

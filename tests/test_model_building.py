@@ -11,7 +11,7 @@ from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.io.model_io import save_model_npz
 from d3dmm.io.models import load_model
 from d3dmm.io.targets import Target, save_target
-from d3dmm.training.model_building import build_model
+from d3dmm.training.model_building import build_model, learnable, min_observing_scans
 from d3dmm.training.model_measures import compactness, patch_mask, vertex_distance
 
 RANK = 4
@@ -67,6 +67,28 @@ def test_a_model_from_holed_registrations_spans_unseen_faces(tmp_path, small_mod
     np.testing.assert_array_equal(loaded.landmark_ids, small_model.landmark_ids)
     assert sorted(loaded.regions) == sorted(small_model.regions)
     assert loaded.metadata["method"] == "ppca" and loaded.n_components == RANK
+
+
+def test_vertices_seen_in_fewer_scans_than_a_row_has_parameters_keep_their_registered_positions(tmp_path, small_model,
+                                                                                              scans):
+    truth, moved, observed = scans
+    region = ~patch_mask(small_model.mean, 0.15, np.random.default_rng(1), n_patches=(1, 1))
+    observed = observed.copy()
+    observed[4:, region] = False  # seen by at most 4 scans: fewer than K + 1 = 5
+    _write(tmp_path, small_model, moved[:24], observed[:24])
+    messages = []
+    model, report = build_model(tmp_path, method="ppca", n_components=RANK, say=messages.append, progress=False)
+    kept = int(np.count_nonzero(learnable(observed[:24], RANK)[1]))
+    assert kept >= region.sum() and report["vertices_kept_registered"] == kept
+    assert messages == [f"{tmp_path}: {kept} vertices observed in fewer than 5 scans (at least 3, and K + 1 = 5 to "
+                        "determine their rows) keep their registered positions"]
+    # Their rows fitted from 4 scans missed unseen faces by 0.47 mm; from the registered positions, nothing.
+    from d3dmm.core.similarity import aligned
+
+    errors = [vertex_distance(model.instance(model.project_shape(aligned(s, model.mean))).reshape(-1),
+                              aligned(s, model.mean).reshape(-1)) for s in truth[24:]]
+    assert np.mean(errors) < 0.01
+    assert min_observing_scans(2) == 3 and min_observing_scans(40) == 41
 
 
 @pytest.mark.slow  # about 4 s: a render

@@ -25,8 +25,13 @@ from d3dmm.io.targets import load_target
 from d3dmm.optim.ppca import METHODS, PPCA
 
 MISSING = ("observed", "none")
-# A vertex observed in fewer scans than this cannot be learnt from its observations: it keeps
-# its registered (prior-filled) positions in every scan.
+# A vertex observed in fewer scans than this, or than the K + 1 parameters of its row of a
+# K-component model ([w_i, m_i] per coordinate), cannot be learnt from its observations: it keeps
+# its registered (prior-filled) positions in every scan. Below K + 1 observing scans the row's
+# least-squares system is singular but for the latents' posterior covariance, so maximum likelihood
+# fits it to noise: 10 registered scans, 4 components, the learnt mean reached 200 mm deep (the
+# template's 69 mm); 48 scans, 20 components, the vertices seen in 3-20 scans missed unseen faces
+# by 3.3-3.4 mm against 2.6 mm for PCA of the complete shapes.
 MIN_OBSERVED_SCANS = 3
 ALIGN_ITERATIONS = 5
 # Weight in the rigid alignment of a vertex the registration filled from its prior, relative to
@@ -148,10 +153,27 @@ def align_rigidly(vertices, weights, reference, iterations=ALIGN_ITERATIONS):
     return out
 
 
-def learnable(observed):
+def min_observing_scans(n_components):
+    """The scans a vertex must be observed in to be learnt as missing elsewhere (see ``MIN_OBSERVED_SCANS``)."""
+    return max(MIN_OBSERVED_SCANS, int(n_components) + 1)
+
+
+def learnable(observed, n_components=0):
     """``(observed, rare)``: the mask with the vertices observed in fewer than
-    ``MIN_OBSERVED_SCANS`` scans counted as observed everywhere, and those vertices (n,)."""
-    rare = observed.sum(axis=0) < MIN_OBSERVED_SCANS
+    :func:`min_observing_scans` scans counted as observed everywhere, and those vertices.
+
+    Parameters
+    ----------
+    observed : (m, n) bool
+    n_components : int
+        K of the model to be fitted.
+
+    Returns
+    -------
+    observed : (m, n) bool
+    rare : (n,) bool
+    """
+    rare = observed.sum(axis=0) < min_observing_scans(n_components)
     return observed | rare, rare
 
 
@@ -198,10 +220,11 @@ def build_model(targets_dir, data_dir=None, template=None, method="ppca", n_comp
     if missing == "none":
         observed = np.ones_like(observed)
     shapes = align_rigidly(vertices, np.where(observed, 1.0, FILL_WEIGHT), template.mean)
-    observed, rare = learnable(observed)
+    observed, rare = learnable(observed, n_components)
     if rare.any():
-        say(f"{targets_dir}: {int(rare.sum())} vertices observed in fewer than {MIN_OBSERVED_SCANS} scans keep "
-            "their registered positions")
+        say(f"{targets_dir}: {int(rare.sum())} vertices observed in fewer than {min_observing_scans(n_components)} "
+            f"scans (at least 3, and K + 1 = {n_components + 1} to determine their rows) keep their registered "
+            "positions")
     ppca = PPCA(n_components, method=method, max_iter=max_iter, tol=tol, group=3, progress=progress)
     ppca.fit(shapes.reshape(len(shapes), -1), observed)
     report = {"scans": len(names), "skipped": len(files) - len(names), "method": method, "missing": missing,

@@ -621,7 +621,8 @@ def build_parser():
                    help="with --targets: shape components (default 40; needs more than K usable scans)")
     p.add_argument("--missing", choices=("observed", "none"), default="observed",
                    help="with --targets: observed (default): vertices the registration filled from its prior are "
-                        "missing; none: every registered vertex counts")
+                        "missing (a vertex seen in fewer than max(3, K + 1) scans keeps its registered "
+                        "positions); none: every registered vertex counts")
     p.set_defaults(func=_cmd_model)
     return parser
 

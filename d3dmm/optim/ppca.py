@@ -379,7 +379,7 @@ class PPCA:
         fit = np.sum(np.matmul(groups, A) * groups)
         residual = xx - 2.0 * float(np.sum(theta * B)) + float(fit)
         if bayes:
-            residual += g * float(np.sum(A * cov))  # both symmetric: the trace of their product
+            residual += g * float(np.vdot(A, cov))  # both symmetric: the trace of their product (no temporary)
         return theta, cov, max(residual / n_obs, 1e-12 * xx / n_obs)
 
     @staticmethod
