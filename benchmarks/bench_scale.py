@@ -1,17 +1,20 @@
 """Training at scale: the fitter's training time and peak memory by number of augmented samples.
 
-Synthesises one pool of training images (3 per identity), then trains a fitter (``train_fitter``
-with the default ``[cascade]``, so above ``stream_above`` samples the cascade streams) on the
-first images of it for each size, each size in its own process so that its peak resident
-memory is its own. ``--quick``: 1302 (434 images x 3 augmentations), 3255 (651 x 5) and 6510
-(1302 x 5) augmented samples; full: 10000 (2000 x 5) and 100000 (20000 x 5).
+Synthesises one pool of training images (3 per identity), then trains a fitter
+(``train_fitter`` with the default ``[cascade]``, so above ``stream_above`` samples the
+cascade streams; the images left in their files, ``load_training_set(hold_images=False)``)
+on the first images of it for each size, each size in its own process so that its peak
+resident memory is its own. ``--quick``: 1302 (434 images x 3 augmentations), 3255 (651 x 5)
+and 6510 (1302 x 5) augmented samples; full: 10000 (2000 x 5) and 100000 (20000 x 5).
 
 Prints one JSON object as its last line: ``samples`` (the sizes), ``peak_mb`` and
 ``train_s`` (the sample count, a string, to the training process's peak RSS in MB and its
 whole training time in seconds: detector, starts and cascade), ``cascade_s`` (the cascade
-alone), ``samples_per_s``, ``streamed``, ``stages_kept``, ``held_out_error`` (the cascade's
-last held-out error per size), ``per_sample_ratio`` (per-sample training time of the largest
-size over the one before it, whole and cascade alone), ``synth_s`` and the bars.
+alone), ``cpu_s`` (the training's processor seconds over all its threads; on a loaded
+machine the BLAS threads' waiting inflates it: run with one BLAS thread to compare),
+``samples_per_s``, ``streamed``, ``stages_kept``, ``held_out_error`` (the cascade's last
+held-out error per size), ``per_sample_ratio`` (per-sample training time of the largest size
+over the one before it: whole, cascade alone and processor time), ``synth_s`` and the bars.
 """
 
 from __future__ import annotations
@@ -53,11 +56,12 @@ def child(data, augmentations):
     from d3dmm.training.train import load_training_set, train_fitter
 
     model = builtin_model()
-    samples, targets = load_training_set(data, progress=False)
-    t = time.perf_counter()
+    samples, targets = load_training_set(data, progress=False, hold_images=False)  # pixels left in the files
+    t, cpu = time.perf_counter(), time.process_time()
     fitter, report = train_fitter(model, samples, targets, CascadeConfig(augmentations=augmentations), progress=False)
-    total = time.perf_counter() - t
+    total, cpu = time.perf_counter() - t, time.process_time() - cpu
     print(json.dumps({"samples": report["augmented_samples"], "train_s": total, "cascade_s": report["cascade_seconds"],
+                      "cpu_s": cpu,
                       "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                       "stages_kept": len(fitter.cascade.stages),
                       "held_out_error": report["cascade_stage_errors"][-1]["held_out"],
@@ -79,7 +83,7 @@ def main():
     from d3dmm.training.config import Config
     from d3dmm.training.synth import synthesize
 
-    out = {"mode": mode, "samples": [], "peak_mb": {}, "train_s": {}, "cascade_s": {}, "samples_per_s": {},
+    out = {"mode": mode, "samples": [], "peak_mb": {}, "train_s": {}, "cascade_s": {}, "cpu_s": {}, "samples_per_s": {},
            "streamed": {}, "stages_kept": {}, "held_out_error": {}}
     with tempfile.TemporaryDirectory(dir=args.scratch) as tmp:
         tmp = Path(tmp)
@@ -101,11 +105,12 @@ def main():
             out["peak_mb"][key] = round(r["peak_mb"], 1)
             out["train_s"][key] = round(r["train_s"], 2)
             out["cascade_s"][key] = round(r["cascade_s"], 2)
+            out["cpu_s"][key] = round(r["cpu_s"], 2)
             out["samples_per_s"][key] = round(r["samples"] / r["train_s"], 2)
             for name in ("streamed", "stages_kept", "held_out_error"):
                 out[name][key] = r[name]
     a, b = (str(n) for n in out["samples"][-2:])
-    per = {k: (out[k][b] / int(b)) / (out[k][a] / int(a)) for k in ("train_s", "cascade_s")}
+    per = {k: (out[k][b] / int(b)) / (out[k][a] / int(a)) for k in ("train_s", "cascade_s", "cpu_s")}
     out["per_sample_ratio"] = {k: round(v, 3) for k, v in per.items()}
     bars = BARS[mode]
     size, most = bars["peak_mb"]

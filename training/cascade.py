@@ -94,8 +94,10 @@ class CascadeTrainer:
         Parameters
         ----------
         model : MorphableModel
-        grays : list of (H, W) or (H, W, 3) arrays, uint8 or float in [0, 1]
-            One image per training sample (augmented copies may share one array).
+        grays : sequence of (H, W) or (H, W, 3) arrays, uint8 or float in [0, 1]
+            One image per training sample (augmented copies may share one array); any
+            sequence (e.g. :class:`d3dmm.training.images.SampleImages`, read on access):
+            streamed, each is read once, in order.
         starts, targets : list of ((n_shape,) float, WeakPerspectivePose)
             Start and target per sample: shape coefficients in standard deviations and
             the pose in image pixels.
@@ -121,11 +123,14 @@ class CascadeTrainer:
         constants = cascade.prepare(model)
         frames = [cascade.frame(p0) for _, p0 in starts]
 
-        def source(i):
-            canonical = frames[i].warp(grays[i])
+        def canonical(i):
+            image = frames[i].warp(grays[i])
             if self.photometric:
-                canonical = augment(canonical, np.random.default_rng([self.seed, i]))
-            return cascade.feature_image(canonical, compact=True)
+                image = augment(image, np.random.default_rng([self.seed, i]))
+            return image
+
+        def source(i):
+            return cascade.feature_image(canonical(i), compact=True)
 
         lms, current, goal = [], [], []
         for frame, (a0, p0), (a1, p1), lm in zip(frames, starts, targets, initial_landmarks):
@@ -138,8 +143,9 @@ class CascadeTrainer:
         self.streamed_ = self.stream_above is not None and len(grays) > self.stream_above
         if self.streamed_:
             d = len(cascade.landmarks) * (cascade.features.dim + 2)  # as Cascade.sample's
-            rows = StreamedRows(source, lambda f, p, i: cascade.sample(f, constants, p, lms[i]), goal, train, held,
-                                d, [f"identity {g!r}" for g in groups], self.scratch_dir, n_jobs=threads,
+            rows = StreamedRows(canonical, lambda image: cascade.feature_image(image, compact=True),
+                                lambda f, p, i: cascade.sample(f, constants, p, lms[i]), goal, train, held, d,
+                                cascade.size, [f"identity {g!r}" for g in groups], self.scratch_dir, n_jobs=threads,
                                 progress=self.progress)
             with rows:
                 cascade.stages, self.stage_errors_, self.lambdas_ = learn_stages(

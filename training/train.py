@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -20,6 +21,7 @@ from d3dmm.io.targets import load_target
 from .cascade import CascadeTrainer
 from .config import CascadeConfig
 from .detector import DetectorTrainer, disturb_box
+from .images import SampleImages, StoredTrainingImage
 from .regressors import check_updater
 
 
@@ -37,7 +39,7 @@ class TrainingImage:
     path: object = None
 
 
-def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
+def load_training_set(data_dir, targets_dir=None, progress=True, model=None, hold_images=True):
     """Samples of a data set and their regression targets.
 
     Parameters
@@ -49,10 +51,14 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
     model : MorphableModel, optional
         The model the targets will train: targets registered with another model, or with
         more coefficients than it has, are refused.
+    hold_images : bool
+        Else each sample's image stays in its file, read when asked for
+        (:class:`d3dmm.training.images.StoredTrainingImage`): memory does not grow with
+        the set (0.9 MB an image held), for sets of tens of thousands.
 
     Returns
     -------
-    samples : list of TrainingImage
+    samples : list of TrainingImage (or StoredTrainingImage)
         Depth and ground truth are dropped on loading, so thousands fit in memory.
     targets : list of ((k,) float mm, WeakPerspectivePose)
     """
@@ -91,10 +97,10 @@ def load_training_set(data_dir, targets_dir=None, progress=True, model=None):
             targets.append((t.alpha, t.pose))
             image = TrainingImage(*load_image_and_landmarks(file), path=file)
             _check_sample_of(file, entry, image.identity)
-            samples.append(image)
         else:
             targets.append((sample.alpha, WeakPerspectivePose.from_vector(sample.pose)))
-            samples.append(TrainingImage(sample.image, sample.landmarks, sample.identity, path=file))
+            image = TrainingImage(sample.image, sample.landmarks, sample.identity, path=file)
+        samples.append(image if hold_images else StoredTrainingImage(image.landmarks, image.identity, file))
     if not samples:
         raise ValueError(f"{data_dir}: no sample with a target")
     return samples, targets
@@ -138,8 +144,9 @@ def initialisations(fitter_model, detector, samples, n, rng, box_scale, box_shif
     out = []
     for i, s in enumerate(tqdm(samples, desc="cascade starts", unit="image", disable=not progress)):
         box = landmark_box(s.landmarks[detector.indices])
+        image = s.image  # once: it may be read from its file
         for _ in range(n):
-            lm = detector.detect(s.image, disturb_box(box, rng, box_scale, box_shift))
+            lm = detector.detect(image, disturb_box(box, rng, box_scale, box_shift))
             out.append((i, lm, cascade_start(fitter_model, lm, n_shape, start.kind, start.sigma_mm)))
     return out
 
@@ -165,8 +172,9 @@ def train_detector(samples, config=None):
         ``detector_stage_errors`` and ``detector_lambdas``.
     """
     c = config or CascadeConfig()
-    det = DetectorTrainer(c.detector_stages, c.detector_perturbations, tuple(c.lambdas), c.held_out_fraction, c.seed)
-    det.fit([s.image for s in samples], np.array([s.landmarks for s in samples]), [s.identity for s in samples])
+    det = DetectorTrainer(c.detector_stages, c.detector_perturbations, tuple(c.lambdas), c.held_out_fraction, c.seed,
+                          stream_above=c.stream_above, n_jobs=len(os.sched_getaffinity(0)))
+    det.fit(SampleImages(samples), np.array([s.landmarks for s in samples]), [s.identity for s in samples])
     return det.detector_, {"detector_stage_errors": det.stage_errors_, "detector_lambdas": det.lambdas_}
 
 
@@ -208,7 +216,7 @@ def train_fitter(model, samples, targets, config=None, progress=True, detector=N
                              photometric=c.photometric, progress=progress, stream_above=c.stream_above)
     trainer.fit(
         model,
-        [samples[i].image for i, _, _ in starts],
+        SampleImages(samples, [i for i, _, _ in starts]),
         [first for _, _, first in starts],
         [(targets[i][0][:k] / model.std[:k], targets[i][1]) for i, _, _ in starts],
         np.array([lm for _, lm, _ in starts]),
