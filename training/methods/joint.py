@@ -14,7 +14,7 @@ from d3dmm.core.contour import contour_candidates
 from d3dmm.fit.joint import VIEW_ERROR_CORRELATION, landmark_joint_fit
 
 from .base import FittingMethod, choose_by_face_rmse
-from .ours import CascadeMethod
+from .ours import FoldCascade
 
 
 class JointMethod(FittingMethod):
@@ -42,21 +42,12 @@ class JointMethod(FittingMethod):
         return self.fit_images([image], [start])[0]
 
 
-class CascadeJointMethod(JointMethod):
+class CascadeJointMethod(FoldCascade, JointMethod):
     """The fold's cascade (shared with ``ours``), its shape update pooled over the views."""
 
     name = "ours_joint"
     label = "ours, joint (shared shape)"
     split_error = True
-
-    def fit(self, samples):
-        cascade = samples.shared.get(CascadeMethod.name)
-        self.cascade_ = cascade if cascade is not None else CascadeMethod(self.model, self.config).fit(samples)
-        return self
-
-    def from_fitter(self, fitter):
-        self.cascade_ = CascadeMethod(self.model, self.config).from_fitter(fitter)
-        return self
 
     def fit_images(self, images, starts):
         return self.cascade_.fitter_.fit_joint(images, landmarks=[s.landmarks for s in starts])

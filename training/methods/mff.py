@@ -17,7 +17,7 @@ from d3dmm.fit.landmark_fit import landmark_linear_fit, mean_shape_fit
 
 from .base import FittingMethod
 from .joint import JointMethod
-from .ours import CascadeMethod
+from .ours import FoldCascade
 
 
 class MffMethod(FittingMethod):
@@ -50,20 +50,11 @@ class MffMethod(FittingMethod):
         return None
 
 
-class CascadeMffMethod(MffMethod):
+class CascadeMffMethod(FoldCascade, MffMethod):
     """The same refinement from our cascade's fit (the fold's cascade, shared with ``ours``)."""
 
     name = "ours+mff"
     label = "ours + MFF refinement"
-
-    def fit(self, samples):
-        cascade = samples.shared.get(CascadeMethod.name)
-        self.cascade_ = cascade if cascade is not None else CascadeMethod(self.model, self.config).fit(samples)
-        return self
-
-    def from_fitter(self, fitter):
-        self.cascade_ = CascadeMethod(self.model, self.config).from_fitter(fitter)
-        return self
 
     def start(self, image, start):
         fit = self.cascade_.fit_image(image, start)

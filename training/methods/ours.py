@@ -24,7 +24,7 @@ class CascadeMethod(FittingMethod):
         self.fitter_, self.report_ = train_fitter(self.model, samples.images, samples.targets, self.config.cascade,
                                                   progress=False, detector=samples.detector,
                                                   detector_report=samples.detector_report)
-        samples.shared[self.name] = self  # ours+mff refines this fold's cascade, not a second one
+        samples.shared[self.name] = self  # ours+mff and ours_joint use this fold's cascade, not a second one
         return self
 
     def from_fitter(self, fitter):
@@ -35,3 +35,17 @@ class CascadeMethod(FittingMethod):
         if start.alpha is not None and start.pose is not None:
             return self.fitter_.fit_from(image, start.alpha, start.pose, start.landmarks)
         return self.fitter_.fit(image, landmarks=start.landmarks)
+
+
+class FoldCascade:
+    """For a method built on the fold's cascade (``ours+mff``, ``ours_joint``): ``fit`` takes the
+    one ``ours`` trained on the fold (training it when ``ours`` is not run), as ``cascade_``."""
+
+    def fit(self, samples):
+        cascade = samples.shared.get(CascadeMethod.name)
+        self.cascade_ = cascade if cascade is not None else CascadeMethod(self.model, self.config).fit(samples)
+        return self
+
+    def from_fitter(self, fitter):
+        self.cascade_ = CascadeMethod(self.model, self.config).from_fitter(fitter)
+        return self
