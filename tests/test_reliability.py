@@ -179,8 +179,14 @@ def test_workers_end_with_their_parent(tmp_path):
         "        time.sleep(120)\n"
         "Parallel(n_jobs=2)(delayed(task)(i) for i in range(2))\n")
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
-    workers = {int(parent.stdout.readline()), int(parent.stdout.readline())}
-    assert parent.pid not in workers
+    workers = set()
+    while len(workers) < 2:  # the two workers' pids (a blank line, seen once under load, is skipped)
+        line = parent.stdout.readline()
+        if not line:
+            break
+        if line.strip():
+            workers.add(int(line))
+    assert len(workers) == 2 and parent.pid not in workers
 
     def alive(pid):
         try:
