@@ -19,10 +19,16 @@ class RegistrationConfig:
     landmark_lambda_mm2: float = 9.0  # prior weight of the landmark-only fit (landmark noise variance)
     prior_fit_iterations: int = 1  # Gauss-Newton steps of the in-loop 3DMM fit per NICP step
     fit_lambda_mm2: float = 3.0  # prior weight of the fits to correspondences
-    initial_fits: int = 2  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
-    stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.5])  # NICP stiffness per level
-    landmark_weight: list = field(default_factory=lambda: [1.5, 0.5, 0.0])  # landmark weight per level
-    iterations_per_level: int = 2
+    initial_fits: int = 6  # 3DMM fits to closest points before NICP (0: start from the landmark fit)
+    # Those fits' schedules, each spread evenly over them (``RegistrationConfig.initial_step``): shape
+    # components coarse to fine (at most prior_components), the prior weight, and a factor on the
+    # inexact landmarks' weight (annotated, outline, curvature points), which NICP's fits continue to 0
+    initial_components: list = field(default_factory=lambda: [10, 20, 40, 80, 120])
+    initial_lambda_mm2: list = field(default_factory=lambda: [10.0, 10.0, 3.0])
+    initial_landmark_fade: list = field(default_factory=lambda: [1.0, 0.7, 0.5, 0.3])
+    stiffness: list = field(default_factory=lambda: [3.0, 1.2, 0.8, 0.5])  # NICP stiffness per level
+    landmark_weight: list = field(default_factory=lambda: [1.5, 0.8, 0.3, 0.0])  # landmark weight per level
+    iterations_per_level: int = 1
     shared_preconditioner: bool = True  # precondition CG with one factor per template (else one per scan)
     refactor_each_level: bool = False  # new Cholesky factor per stiffness level (else one, reused by CG)
     cg_tolerance: float = 1e-3  # relative residual at which a step's conjugate gradients stop
@@ -46,6 +52,19 @@ class RegistrationConfig:
     target_components: int = 0  # components of the equation-16 target fit (0: all)
     target_lambda_mm2: float = 0.1  # prior weight of the target fit
 
+    def initial_step(self, i):
+        """``(components, lambda_mm2, landmark_fade)`` of initial fit ``i`` (0-based): each schedule's
+        entries share the ``initial_fits`` fits evenly, in order (a fade of 1 without annealing)."""
+        def at(values):
+            return values[min(i * len(values) // max(self.initial_fits, 1), len(values) - 1)]
+
+        fade = at(self.initial_landmark_fade) if self.anneal_fit_landmarks else 1.0
+        return min(int(at(self.initial_components)), self.prior_components), float(at(self.initial_lambda_mm2)), fade
+
+    def start_fade(self):
+        """The inexact landmarks' factor the initial fits end with (1 without them), where NICP's fits take it up."""
+        return self.initial_step(self.initial_fits - 1)[2] if self.initial_fits > 0 else 1.0
+
     def validate(self, where):
         if len(self.stiffness) == 0 or len(self.stiffness) != len(self.landmark_weight):
             raise ValueError(f"{where} stiffness and landmark_weight: expected lists of the same non-zero length, "
@@ -57,6 +76,15 @@ class RegistrationConfig:
                     "initial_fits", "target_components", "fit_tangent_weight", "fit_landmark_weight"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{where} {key}: expected a value >= 0, got {getattr(self, key)}")
+        for key in ("initial_components", "initial_lambda_mm2", "initial_landmark_fade"):
+            if len(getattr(self, key)) == 0:
+                raise ValueError(f"{where} {key}: expected a non-empty list")
+        if any(int(k) != k or k < 1 for k in self.initial_components):
+            raise ValueError(f"{where} initial_components: expected positive integers, got {self.initial_components}")
+        if any(v < 0 for v in self.initial_lambda_mm2):
+            raise ValueError(f"{where} initial_lambda_mm2: expected values >= 0, got {self.initial_lambda_mm2}")
+        if any(not 0 <= v <= 1 for v in self.initial_landmark_fade):
+            raise ValueError(f"{where} initial_landmark_fade: expected values in [0, 1], got {self.initial_landmark_fade}")
         if any(a <= 0 for a in self.stiffness):
             raise ValueError(f"{where} stiffness: expected positive values, got {self.stiffness}")
         if self.landmark_source not in LANDMARK_SOURCES:

@@ -151,7 +151,10 @@ class _ScanFit:
                             init=fit, normals=normals, tangent_weight=tangent, allow_scale=c.fit_scale)
         return fit
 
-    def __call__(self, targets, accepted, scan_normals, init, iterations, landmark_factor=1.0):
+    def __call__(self, targets, accepted, scan_normals, init, iterations, landmark_factor=1.0, components=None,
+                 lam=None):
+        """The fit to the accepted matches from ``init``; ``components`` and ``lam`` (default the
+        in-loop fits' ``prior_components`` and ``fit_lambda_mm2``) as the initial fits' schedule says."""
         c = self.c
         if accepted.sum() < 3:
             return init
@@ -164,9 +167,9 @@ class _ScanFit:
             lm = self.terms.rows(self.model, init, c.fit_landmark_weight, landmark_factor)
             ids, points_, weights, normals, tangent = (np.concatenate([a, b]) for a, b in
                                                        zip((ids, points_, weights, normals, tangent), lm))
-        return fit_model(self.model, ids, points_, weights=weights, lam=c.fit_lambda_mm2, n_components=self.k,
-                         init=init, iterations=iterations, normals=normals, tangent_weight=tangent,
-                         allow_scale=c.fit_scale)
+        return fit_model(self.model, ids, points_, weights=weights, lam=c.fit_lambda_mm2 if lam is None else lam,
+                         n_components=self.k if components is None else components, init=init, iterations=iterations,
+                         normals=normals, tangent_weight=tangent, allow_scale=c.fit_scale)
 
 
 def landmark_terms(model, points, landmarks, pixels_per_mm, convention, config):
@@ -188,13 +191,22 @@ def landmark_terms(model, points, landmarks, pixels_per_mm, convention, config):
 
 def start_fit(model, scan, scan_fit, matching, config, start=None):
     """Phase 2: the 3DMM fit to the landmarks (or ``start``, a fit already made), then
-    ``initial_fits`` fits to the closest scan points."""
+    ``initial_fits`` fits to the closest scan points.
+
+    Those fits go coarse to fine (``initial_components``: a few components first, so the scan
+    shapes the face before the fine ones can follow the landmarks' errors; a fit with fewer
+    components than its start keeps only those), their prior weight falls
+    (``initial_lambda_mm2``), and the inexact landmarks fade (``initial_landmark_fade``): the scan
+    fixes the surface, and then the shape model, rather than the annotations, the template's
+    place along it.
+    """
     fit = scan_fit.landmarks_only() if start is None else start
-    for _ in range(config.initial_fits):
+    for i in range(config.initial_fits):
         current = fit.vertices(model)
         raw, accepted, _, scan_normals = scan.match_with_normals(current, vertex_normals(current, model.triangles),
                                                                  matching)
-        fit = scan_fit(raw, accepted, scan_normals, fit, START_FIT_ITERATIONS)
+        components, lam, fade = config.initial_step(i)
+        fit = scan_fit(raw, accepted, scan_normals, fit, START_FIT_ITERATIONS, fade, components=components, lam=lam)
     return fit
 
 
@@ -216,7 +228,8 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config):
     lm_target_full[terms.ids] = terms.targets
     lm_scale = np.zeros(model.n_vertices)
     lm_scale[terms.ids] = VERTEX_SPREAD_MM / terms.spread
-    peak = max(c.landmark_weight)  # the fits' landmark factor: the schedule over its largest value
+    peak = max(c.landmark_weight)  # the fits' landmark factor: the schedule over its largest value,
+    carried = c.start_fade()  # from where the initial fits left it
     for level, (alpha, beta) in enumerate(zip(c.stiffness, c.landmark_weight)):
         for it in range(c.iterations_per_level):
             normals = vertex_normals(vertices, model.triangles)
@@ -227,7 +240,7 @@ def nicp_steps(model, scan, fit, scan_fit, matching, config):
             w2 = accepted.astype(float)
             if c.prior:
                 # The fits' landmark weight follows NICP's schedule: to zero once the scan holds the template.
-                factor = (beta / peak if peak > 0 else 0.0) if c.anneal_fit_landmarks else 1.0
+                factor = carried * (beta / peak if peak > 0 else 0.0) if c.anneal_fit_landmarks else 1.0
                 fit = scan_fit(raw, accepted, scan_normals, fit, c.prior_fit_iterations, factor)
                 filled = fit.vertices(model)
                 if c.fill_along_normal:

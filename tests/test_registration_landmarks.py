@@ -149,3 +149,38 @@ def test_settings_that_reject_every_match_fail_the_scan_saying_so(annotated_set,
                                          r"\[registration\] border_px = 100000, max_distance_mm = 10 or "
                                          r"max_normal_angle_deg = 45 rejects the rest$"):
         register(default_model, s.points, s.landmarks, s.pixels_per_mm, config, convention="annotated")
+
+
+def test_the_initial_fits_follow_their_schedules():
+    c = RegistrationConfig()
+    steps = [c.initial_step(i) for i in range(c.initial_fits)]
+    # Each schedule's entries share the six fits evenly, in order; components at most prior_components.
+    assert [k for k, _, _ in steps] == [10, 10, 20, 40, 80, 120]
+    assert [lam for _, lam, _ in steps] == [10.0, 10.0, 10.0, 10.0, 3.0, 3.0]
+    assert [fade for _, _, fade in steps] == [1.0, 1.0, 0.7, 0.5, 0.5, 0.3]
+    assert c.start_fade() == 0.3
+    assert RegistrationConfig(prior_components=30).initial_step(5)[0] == 30
+    assert RegistrationConfig(anneal_fit_landmarks=False).start_fade() == 1.0
+    assert RegistrationConfig(initial_fits=0).start_fade() == 1.0
+    for key, value, message in (("initial_components", [], "expected a non-empty list"),
+                                ("initial_components", [10, 0], "expected positive integers"),
+                                ("initial_lambda_mm2", [-1.0], "expected values >= 0"),
+                                ("initial_landmark_fade", [1.5], r"expected values in \[0, 1\]")):
+        with pytest.raises(ValueError, match=rf"^\[registration\] {key}: {message}"):
+            RegistrationConfig(**{key: value}).validate("[registration]")
+
+
+@pytest.mark.slow
+def test_coarse_to_fine_initial_fits_place_annotated_scans_nearer_the_truth(annotated_set, default_model):
+    # The annotations' errors decide less of where the template sits along the surface when the
+    # initial fits start with a few components and let the annotations fade; the old start (two
+    # fits with every component, the annotations at full weight) for comparison.
+    old = RegistrationConfig(initial_fits=2, initial_components=[120], initial_lambda_mm2=[3.0],
+                             initial_landmark_fade=[1.0])
+    errors = {"default": [], "old": []}
+    for path in sorted((annotated_set / "samples").glob("*.npz")):
+        s = load_sample(path)
+        for name, config in (("default", RegistrationConfig()), ("old", old)):
+            r = register(default_model, s.points, s.landmarks, s.pixels_per_mm, config, convention="annotated")
+            errors[name].append(np.linalg.norm(r.vertices - s.vertices, axis=1).mean())
+    assert np.mean(errors["default"]) < 0.9 * np.mean(errors["old"])
