@@ -67,3 +67,11 @@ def test_the_variable_projection_fit_reaches_the_joint_least_squares_minimum(sma
     # The start's few steps land near it.
     few, few_pose = landmark_linear_fit(m, lm2d, lam=lam, n_components=k, pose=start, iterations=START_ITERATIONS)
     assert np.abs(few_pose.project(m.landmarks(few)) - pose.project(m.landmarks(alpha))).max() < 0.5
+
+
+def test_no_shape_components_is_a_pose_fit(small_model):
+    truth = WeakPerspectivePose.from_euler(1.5, 12, -4, 3, tx=300, ty=200)
+    alpha, pose = landmark_linear_fit(small_model, truth.project(small_model.landmarks()), n_components=0)
+    assert np.abs(alpha).max() == 0.0
+    np.testing.assert_allclose(pose.euler, truth.euler, atol=1e-6)
+    assert pose.scale == pytest.approx(1.5, rel=1e-9)

@@ -83,7 +83,8 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     prior = lam / model.variances[:k]
     if pose is None:
         pose = fit_pose(mean, target)
-    no_shape = np.zeros((len(use), 3, 0))
+    n = len(use)
+    no_shape = np.zeros((n, 3, 0))
     diagonal = np.diag_indices(k)
     fitted = {"alpha": np.zeros(k)}
 
@@ -91,13 +92,15 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         """The best shape at this pose: ``(alpha, scaled shape block A (2L, k), Cholesky of the normal matrix)``."""
         if plan.table is not None:
             # The jaw's vertices follow the outline of the current shape at the current pose.
-            local = plan.local_mean + (plan.local_basis.reshape(-1, k) @ fitted["alpha"]).reshape(-1, 3)
+            local = plan.local_mean + (plan.local_basis.reshape(3 * len(plan.local_mean), k) @ fitted["alpha"]).reshape(-1, 3)
             picked = plan.table.pick(local, rot)
             mean[plan.rows] = plan.local_mean[picked]
             basis[plan.rows] = plan.local_basis[picked]
         s = np.exp(log_s)
-        a = s * np.matmul(rot[:2], basis).reshape(-1, k)  # d(image position)/d(alpha), (2L, k)
+        a = s * np.matmul(rot[:2], basis).reshape(2 * n, k)  # d(image position)/d(alpha), (2L, k)
         b = (target - s * (mean @ rot[:2].T) - t).reshape(-1)
+        if k == 0:  # the mean shape: a pose fit
+            return fitted["alpha"], a, None
         h = a.T @ a
         h[diagonal] += prior  # positive definite: the prior's precision is
         # LAPACK's Cholesky solve directly: numpy's and scipy's wrappers cost more than the
@@ -113,11 +116,13 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
         log_s, rot, t = state.x[0], state.rotation, state.x[4:6]
         alpha, a, factor = shape_at(log_s, rot, t)
         s = np.exp(log_s)
-        x = (mean + (basis.reshape(-1, k) @ alpha).reshape(-1, 3)) @ rot.T  # (L, 3), rotated shape
+        x = (mean + (basis.reshape(3 * n, k) @ alpha).reshape(n, 3)) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
         j = projection_jacobian(x, s, rot, no_shape).reshape(-1, 6)
-        aj = a.T @ j
-        schur = j.T @ j - aj.T @ dpotrs(factor, aj)[0]
+        schur = j.T @ j
+        if factor is not None:
+            aj = a.T @ j
+            schur -= aj.T @ dpotrs(factor, aj)[0]
         return NormalEquations(schur, j.T @ r, float(r @ r + alpha @ (prior * alpha)))
 
     start = State(np.array([pose.log_scale, 0.0, 0.0, 0.0, pose.tx, pose.ty]), pose.rotation)
@@ -166,7 +171,7 @@ def _plan(model, use, k, contour):
         # Candidates as indices into `every`.
         table = CandidateTable.of({i: np.searchsorted(every, c) for i, c in contour.items()}, local.mean)
         rows = np.array([int(np.flatnonzero(use == i)[0]) for i in table.landmarks.tolist()])
-        plan = replace(plan, table=table, rows=rows, local_mean=local.mean, local_basis=local.basis.reshape(-1, 3, k))
+        plan = replace(plan, table=table, rows=rows, local_mean=local.mean, local_basis=local.basis.reshape(len(every), 3, k))
     if len(plans) >= _MAX_PLANS:
         plans.clear()
     plans[key] = plan
