@@ -190,7 +190,7 @@ def test_fit_stage_chooses_lambda_per_target(n, d):
 
 
 def test_default_fitter_is_built_once_and_cached(tmp_path, monkeypatch):
-    import training.default_fitter as df
+    import d3dmm.training.default_fitter as df
 
     monkeypatch.setenv("D3DMM_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(df, "IDENTITIES", 6)
@@ -347,7 +347,7 @@ def test_dlib_detector_and_landmarker_on_a_photo():
 
 def test_box_corrections_are_learned_on_renders_and_applied(trained, monkeypatch):
     import d3dmm.fit.face_detector as fd
-    import training.box_correction as bc
+    import d3dmm.training.box_correction as bc
     from d3dmm.fit.face_detector import Face, corrected_box
     from d3dmm.training.train import TrainingImage
 

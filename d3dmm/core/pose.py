@@ -15,6 +15,7 @@ fitted shape can be rendered into a sample's camera.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,8 +51,9 @@ class WeakPerspectivePose:
         rotvec = np.asarray(self.rotvec, dtype=float).reshape(-1)
         if rotvec.shape != (3,):
             raise ValueError(f"pose rotvec: expected 3 values, got {rotvec.size}")
-        values = [self.log_scale, self.tx, self.ty, self.depth_offset, *rotvec]
-        if not np.all(np.isfinite(values)):
+        values = [self.log_scale, self.tx, self.ty, self.depth_offset, *rotvec.tolist()]
+        # math on seven floats: every fit makes several poses, where numpy's per-call cost shows.
+        if not all(map(math.isfinite, values)):
             raise ValueError(f"pose: non-finite value in {values}")
         object.__setattr__(self, "rotvec", rotvec)
 

@@ -84,11 +84,14 @@ class Cascade:
         return np.exp(p[0]) * (shape @ rotation[:2].T) + p[4:6], visible
 
     def sample(self, hog, constants, params, initial_landmarks):
-        """(d,) float: masked features at the projected landmarks, then the initial-landmark residuals."""
+        """(d,) float: masked features at the projected landmarks, then the initial-landmark residuals
+        (0 where an initial landmark is unknown)."""
         points, visible = self.project(constants, params)
-        d = self.features.at(hog, points) * visible[:, None]
+        d = self.features.at(hog, points)
+        d[~visible] = 0.0
         residual = (initial_landmarks - points) / self.size
-        return np.concatenate([d.reshape(-1), np.nan_to_num(residual).reshape(-1)])
+        residual[np.isnan(residual)] = 0.0  # nan_to_num's own checks cost as much as the rest here
+        return np.concatenate([d.reshape(-1), residual.reshape(-1)])
 
     def run_params(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
         """Apply the stages; the canonical parameters after each, and the frame.

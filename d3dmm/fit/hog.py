@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 
 N_BINS = 9
-# cos of the inner bin edges 20, 40, ..., 160 degrees (decreasing).
-_EDGE_COS = np.cos(np.deg2rad(np.arange(1, N_BINS) * 180.0 / N_BINS))
+# Bin of the integer part of angle * 9 / pi + 9 (0 to 18) for an angle in (-pi, pi].
+_FOLD = np.concatenate([np.arange(N_BINS), np.arange(N_BINS), [0]]).astype(np.int32)
 
 
 def orientation_channels(gray, out=None):
@@ -38,28 +38,38 @@ def orientation_channels(gray, out=None):
     gray = np.asarray(gray, dtype=np.float32)
     g_row = np.zeros_like(gray)
     g_col = np.zeros_like(gray)
-    g_row[1:-1] = gray[2:] - gray[:-2]
-    g_col[:, 1:-1] = gray[:, 2:] - gray[:, :-2]
-    magnitude = np.hypot(g_row, g_col)
-    # The unsigned orientation, without arctan2: fold each gradient into the upper half
-    # plane, where the angle falls as its cosine rises, and count the bin edges passed
-    # (cos <= edge, compared as g_col <= edge * magnitude to skip a division).
-    flip = (g_row < 0) | ((g_row == 0) & (g_col < 0))
-    folded = np.where(flip, -g_col, g_col)
-    bins = np.zeros(gray.shape, np.int32)
-    for edge in _EDGE_COS.astype(np.float32):
-        bins += folded <= edge * magnitude
-    # A zero gradient passes every edge; it belongs in bin 0 (its magnitude is 0 anyway).
-    bins[magnitude == 0] = 0
+    np.subtract(gray[2:], gray[:-2], out=g_row[1:-1])
+    np.subtract(gray[:, 2:], gray[:, :-2], out=g_col[:, 1:-1])
+    # sqrt(x^2 + y^2) in place: numpy's hypot (overflow-safe, which gradients of [0, 1] images
+    # never need) costs half this function's time by itself, and OpenCV's magnitude rounds a few
+    # pixels differently with the arrays' memory alignment (a fit would not repeat itself).
+    magnitude = g_row * g_row
+    magnitude += g_col * g_col
+    np.sqrt(magnitude, out=magnitude)
+    # The unsigned orientation's bin, from numpy's arctan2 (scikit-image's; OpenCV's phase is
+    # within 0.01 degrees only, enough to move pixels across bin edges): angle * 9 / pi + 9 lies
+    # in (0, 18], whose integer part names the bin twice over (and 18, at 180 degrees, bin 0).
+    turns = np.arctan2(g_row, g_col)
+    turns *= np.float32(N_BINS / np.pi)
+    turns += np.float32(N_BINS)
+    bins = np.take(_FOLD, turns.astype(np.int32), mode="clip")  # NaN (refused upstream) stays in range
     if out is None:
         out = np.zeros(gray.size * N_BINS, np.float32)
     else:
         out.fill(0.0)
-    out[np.arange(gray.size) * N_BINS + bins.reshape(-1)] = magnitude.reshape(-1)
+    out[_offsets(gray.size) + bins.reshape(-1)] = magnitude.reshape(-1)
     return out.reshape(gray.shape + (N_BINS,))
 
 
 _scratch = threading.local()
+
+
+def _offsets(size):
+    """(size,) int: each pixel's first slot in a flat (size * 9) channel buffer, kept per thread."""
+    offsets = getattr(_scratch, "offsets", None)
+    if offsets is None or offsets.size != size:
+        offsets = _scratch.offsets = np.arange(0, size * N_BINS, N_BINS)
+    return offsets
 
 
 def _channel_buffer(size):
@@ -139,9 +149,11 @@ class HogImage:
     def descriptors(self, points, cell_px=6, n_cells=4, eps=1e-6):
         """HOG descriptors ``(L, n_cells^2 * 9)``: the cells round each point, L2-Hys normalised."""
         d = self.cells(points, cell_px, n_cells).reshape(len(points), -1)
-        d = d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
-        d = np.minimum(d, 0.2)
-        return d / np.sqrt(np.sum(d**2, axis=1, keepdims=True) + eps**2)
+        # In place, the squared norms by einsum: a cascade stage samples this at every landmark.
+        d /= np.sqrt(np.einsum("ij,ij->i", d, d) + eps**2)[:, None]
+        np.minimum(d, 0.2, out=d)
+        d /= np.sqrt(np.einsum("ij,ij->i", d, d) + eps**2)[:, None]
+        return d
 
 
 class PatchImage(HogImage):

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass, replace
 
@@ -21,7 +22,7 @@ from d3dmm.core.contour import CandidateTable
 from d3dmm.core.landmarks import check_landmarks
 from d3dmm.core.pose import WeakPerspectivePose
 from d3dmm.core.rotation import matrix_to_rotvec
-from d3dmm.fit.posefit import fit_pose, projection_jacobian
+from d3dmm.fit.posefit import fit_pose, pose_state, projection_jacobian
 from d3dmm.optim.gauss_newton import NormalEquations, RotationBlock, State, solve
 
 
@@ -76,47 +77,58 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
     landmarks, use = _usable(model, landmarks)
     k = model.n_components if n_components is None else min(n_components, model.n_components)
     plan = _plan(model, use, k, contour)
+    target = landmarks[use]
+    seed = pose_state(plan.mean, target) if pose is None else State(np.array([pose.log_scale, 0.0, 0.0, 0.0, pose.tx, pose.ty]), pose.rotation)
+    alpha, state = _variable_projection(plan, target, lam / model.variances[:k], iterations, seed)
+    full = np.zeros(model.n_components)
+    full[:k] = alpha
+    t = state.x[4:6]
+    return full, WeakPerspectivePose(float(state.x[0]), matrix_to_rotvec(state.rotation), float(t[0]), float(t[1]), 0.0)
+
+
+def _variable_projection(plan, target, prior, iterations, seed):
+    """:func:`landmark_linear_fit`'s solve on a plan: ``(alpha (k,) mm, State of the pose)``.
+
+    ``prior`` ``(k,)``: lam / variances; ``seed``: the pose's start (a :func:`pose_state`).
+    """
+    k, n = len(prior), len(target)
     mean, basis = plan.mean, plan.basis
     if plan.table is not None:
         mean, basis = mean.copy(), basis.copy()  # the jaw's rows change with the outline
-    target = landmarks[use]
-    prior = lam / model.variances[:k]
-    if pose is None:
-        pose = fit_pose(mean, target)
-    n = len(use)
+    flat_basis = basis.reshape(3 * n, k)  # a view: it follows the jaw's rows
     no_shape = np.zeros((n, 3, 0))
-    diagonal = np.diag_indices(k)
-    fitted = {"alpha": np.zeros(k)}
+    fitted = [np.zeros(k)]
 
     def shape_at(log_s, rot, t):
         """The best shape at this pose: ``(alpha, scaled shape block A (2L, k), Cholesky of the normal matrix)``."""
         if plan.table is not None:
             # The jaw's vertices follow the outline of the current shape at the current pose.
-            local = plan.local_mean + (plan.local_basis.reshape(3 * len(plan.local_mean), k) @ fitted["alpha"]).reshape(-1, 3)
+            local = plan.local_mean + (plan.local_flat @ fitted[0]).reshape(-1, 3)
             picked = plan.table.pick(local, rot)
             mean[plan.rows] = plan.local_mean[picked]
             basis[plan.rows] = plan.local_basis[picked]
-        s = np.exp(log_s)
-        a = s * np.matmul(rot[:2], basis).reshape(2 * n, k)  # d(image position)/d(alpha), (2L, k)
+        s = math.exp(log_s)
+        a = np.matmul(rot[:2], basis).reshape(2 * n, k)  # d(image position)/d(alpha), (2L, k)
+        a *= s
         b = (target - s * (mean @ rot[:2].T) - t).reshape(-1)
         if k == 0:  # the mean shape: a pose fit
-            return fitted["alpha"], a, None
+            return fitted[0], a, None
         h = a.T @ a
-        h[diagonal] += prior  # positive definite: the prior's precision is
+        h.reshape(-1)[:: k + 1] += prior  # positive definite: the prior's precision is
         # LAPACK's Cholesky solve directly: numpy's and scipy's wrappers cost more than the
         # (k x k) solve itself here, and the start runs this at every step of every fit.
         factor, alpha, info = dposv(h, a.T @ b)
         if info:
             raise np.linalg.LinAlgError(f"landmark fit: the shape's normal matrix is not positive definite ({info})")
-        fitted["alpha"] = alpha
+        fitted[0] = alpha
         return alpha, a, factor
 
     def evaluate(state):
         # Pose parameters (log s, rotation vector, t), the rotation applied on the left.
         log_s, rot, t = state.x[0], state.rotation, state.x[4:6]
         alpha, a, factor = shape_at(log_s, rot, t)
-        s = np.exp(log_s)
-        x = (mean + (basis.reshape(3 * n, k) @ alpha).reshape(n, 3)) @ rot.T  # (L, 3), rotated shape
+        s = math.exp(log_s)
+        x = (mean + (flat_basis @ alpha).reshape(n, 3)) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
         j = projection_jacobian(x, s, rot, no_shape).reshape(-1, 6)
         schur = j.T @ j
@@ -125,12 +137,8 @@ def landmark_linear_fit(model, landmarks, lam=4.0, n_components=None, iterations
             schur -= aj.T @ dpotrs(factor, aj)[0]
         return NormalEquations(schur, j.T @ r, float(r @ r + alpha @ (prior * alpha)))
 
-    start = State(np.array([pose.log_scale, 0.0, 0.0, 0.0, pose.tx, pose.ty]), pose.rotation)
-    fit = solve(evaluate, start, rotation=RotationBlock(1), iterations=iterations, tol=1e-10)
-    log_s, t = fit.x[0], fit.x[4:6]
-    full = np.zeros(model.n_components)
-    full[:k] = shape_at(log_s, fit.rotation, t)[0]  # the shape at the final pose
-    return full, WeakPerspectivePose(float(log_s), matrix_to_rotvec(fit.rotation), float(t[0]), float(t[1]), 0.0)
+    fit = solve(evaluate, seed, rotation=RotationBlock(1), iterations=iterations, tol=1e-10)
+    return shape_at(fit.x[0], fit.rotation, fit.x[4:6])[0], fit  # the shape at the final pose
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,7 +147,8 @@ class _Plan:
 
     ``mean (L, 3)`` and ``basis (L, 3, k)`` are the landmarks' rows; with outline candidates,
     ``table`` indexes ``local_mean (V, 3)`` and ``local_basis (V, 3, k)`` (every candidate
-    vertex) and ``rows (J,)`` are the jaw landmarks' rows in ``mean``.
+    vertex; ``local_flat`` is it as ``(3 V, k)``) and ``rows (J,)`` are the jaw landmarks' rows
+    in ``mean``. ``source`` is the candidates' mapping the plan was made from.
     """
 
     mean: np.ndarray
@@ -148,30 +157,38 @@ class _Plan:
     rows: np.ndarray | None = None
     local_mean: np.ndarray | None = None
     local_basis: np.ndarray | None = None
+    local_flat: np.ndarray | None = None
+    source: dict | None = None
 
 
-_PLANS = weakref.WeakKeyDictionary()  # model -> {(landmarks, k, candidates): _Plan}
+_PLANS = weakref.WeakKeyDictionary()  # model -> {(landmarks, k, id of the candidates): _Plan}
 _MAX_PLANS = 64  # per model: landmark sets differ only where points are missing
 
 
 def _plan(model, use, k, contour):
     """The cached :class:`_Plan` of ``model`` for the landmarks ``use`` (iBUG), ``k`` components."""
+    # The candidates by identity (their mapping is made once per model and kept), checked
+    # against the plan's own reference, which also keeps that identity from being reused.
+    key = (use.tobytes(), k, None if contour is None else id(contour))
+    plans = _PLANS.setdefault(model, {})
+    plan = plans.get(key)
+    if plan is not None and plan.source is contour:
+        return plan
+    source = contour
     if contour is not None:
         used = set(use.tolist())
         contour = {i: np.asarray(c) for i, c in contour.items() if i in used}
-    key = (use.tobytes(), k, None if contour is None else tuple((i, c.tobytes()) for i, c in sorted(contour.items())))
-    plans = _PLANS.setdefault(model, {})
-    if key in plans:
-        return plans[key]
     sub = model.landmark_submodel(use, k)
-    plan = _Plan(sub.mean, sub.basis.reshape(len(use), 3, k))
+    plan = _Plan(sub.mean, sub.basis.reshape(len(use), 3, k), source=source)
     if contour:
         every = np.unique(np.concatenate(list(contour.values())))
         local = model.submodel(every, k)
         # Candidates as indices into `every`.
         table = CandidateTable.of({i: np.searchsorted(every, c) for i, c in contour.items()}, local.mean)
         rows = np.array([int(np.flatnonzero(use == i)[0]) for i in table.landmarks.tolist()])
-        plan = replace(plan, table=table, rows=rows, local_mean=local.mean, local_basis=local.basis.reshape(len(every), 3, k))
+        local_basis = local.basis.reshape(len(every), 3, k)
+        plan = replace(plan, table=table, rows=rows, local_mean=local.mean, local_basis=local_basis,
+                       local_flat=local_basis.reshape(3 * len(every), k))
     if len(plans) >= _MAX_PLANS:
         plans.clear()
     plans[key] = plan
@@ -213,18 +230,24 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, 
     alpha_std : (n_shape,) float, standard deviations
     pose : WeakPerspectivePose, px
     """
-    alpha, pose = mean_shape_fit(model, landmarks, POSE_ITERATIONS if kind != "mean_shape" else 4)
-    k = min(n_shape, model.n_components)
-    if kind in ("landmark_fit", "landmark_contour_fit"):
-        contour = None
-        if kind == "landmark_contour_fit":
-            from d3dmm.core.contour import contour_candidates
-
-            contour = contour_candidates(model)  # cached per model
-        alpha, pose = landmark_linear_fit(model, landmarks, lam=(sigma_mm * np.exp(pose.log_scale)) ** 2,
-                                          n_components=k, pose=pose, contour=contour, iterations=iterations)
-    elif kind != "mean_shape":
+    if kind not in START_KINDS:
         raise ValueError(f"cascade start: expected one of {', '.join(START_KINDS)}, got {kind!r}")
+    landmarks, use = _usable(model, landmarks)
+    k = min(n_shape, model.n_components)
     out = np.zeros(n_shape)
-    out[:k] = alpha[:k] / model.std[:k]
-    return out, pose
+    if kind == "mean_shape":
+        return out, fit_pose(_plan(model, use, 0, None).mean, landmarks[use], iterations=4)
+    contour = None
+    if kind == "landmark_contour_fit":
+        from d3dmm.core.contour import contour_candidates
+
+        contour = contour_candidates(model)  # cached per model
+    # One plan serves both fits: its mean rows are the mean shape's (the jaw's move only in a copy).
+    plan = _plan(model, use, k, contour)
+    target = landmarks[use]
+    seed = pose_state(plan.mean, target, iterations=POSE_ITERATIONS)
+    lam = (sigma_mm * math.exp(seed.x[0])) ** 2
+    alpha, state = _variable_projection(plan, target, lam / model.variances[:k], iterations, seed)
+    out[:k] = alpha / model.std[:k]
+    t = state.x[4:6]
+    return out, WeakPerspectivePose(float(state.x[0]), matrix_to_rotvec(state.rotation), float(t[0]), float(t[1]), 0.0)

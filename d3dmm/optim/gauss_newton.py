@@ -259,15 +259,15 @@ def iterate(evaluate, state, *, iterations, rotation=None, prior=None, damping=0
             cost += float(d @ pd)
         if damping:
             H[np.diag_indices(len(H))] *= 1.0 + damping
-        step = _solve(H, g)
+        step = solve_linear(H, g)
         state = update(state, step) if update is not None else default_update(state, step, rotation)
         yield Iteration(i, cost, float(np.sqrt(step @ step)), step, state)
         if tol is not None and np.abs(step).max() < tol:
             return
 
 
-def _solve(H, g):
-    """``H^-1 g`` by LAPACK's LU solve (numpy's ``solve`` costs several times more for the small
+def solve_linear(H, g):
+    """``H^-1 g`` (``g`` (n,) or (n, m)) by LAPACK's LU solve (numpy's ``solve`` costs several times more for the small
     systems of a fit's every step); numpy's error for a singular ``H``."""
     _, _, step, info = dgesv(H, g)
     if info > 0:
