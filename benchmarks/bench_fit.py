@@ -3,7 +3,9 @@ per-stage held-out error, and landmark error before and after the cascade.
 
 Prints one JSON object as its last line: ``fit_ms_median`` (5 stages, 68 landmarks,
 from initial landmarks on a fresh image: normalisation, gradients and HOG included),
-``start_ms_median`` (the landmark-based start alone), ``eos_fit_ms_median``, ``train_s`` (cascade: features and lambda selection),
+``start_ms_median`` (the landmark-based start alone), ``eos_fit_ms_median`` and
+``fit_over_eos``, each fit's time the thread's CPU time on one core (wall-clock medians beside,
+suffix ``_wall``), ``train_s`` (cascade: features and lambda selection),
 ``train_samples``, ``train_peak_mb``, ``stage_val_error``, ``landmark_px_initial``,
 ``landmark_px_final`` and more.
 """
@@ -18,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
@@ -90,7 +93,7 @@ def main():
         fitter.cascade.stages = stages[:5]
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
         set_raycast_threads(1)
-        times, eos_times, start_times = [], [], []
+        cv2.setNumThreads(1)  # OpenCV's own pool too: a thread's CPU time would not count its workers
         eos = None
         try:
             from d3dmm.training.eos_baseline import EosFitter
@@ -98,25 +101,35 @@ def main():
             eos = EosFitter(model, fitter.cascade.n_shape)
         except ImportError:
             pass
+        # Each fit timed by the thread's CPU time (time.thread_time), as bench_track: the process is
+        # pinned to one core, and on a machine whose cores other jobs share, wall time counts their
+        # turns too (the wall-clock medians are reported beside, ``*_wall``).
+        clocks = {"cpu": time.thread_time, "wall": time.perf_counter}
+        times = {c: {"fit": [], "start": [], "eos": []} for c in clocks}
+
+        def timed(key, call):
+            t = {c: clock() for c, clock in clocks.items()}
+            call()
+            for c, clock in clocks.items():
+                times[c][key].append(clock() - t[c])
+
         with threadpool_limits(limits=1):
             for s, lm in zip(tests, starts):
                 fitter.fit(s.image, landmarks=lm)  # warm caches on this image size once
                 break
             for _ in range(5):
                 for s, lm in zip(tests, starts):
-                    t = time.perf_counter()
-                    fitter.fit(s.image, landmarks=lm)
-                    times.append(time.perf_counter() - t)
-                    t = time.perf_counter()
-                    fitter.initial_estimate(lm)  # the landmark-based start alone
-                    start_times.append(time.perf_counter() - t)
+                    timed("fit", lambda: fitter.fit(s.image, landmarks=lm))
+                    timed("start", lambda: fitter.initial_estimate(lm))  # the landmark-based start alone
                     if eos is not None:
-                        t = time.perf_counter()
-                        eos.fit(lm, s.image.shape[:2])
-                        eos_times.append(time.perf_counter() - t)
-        out["fit_ms_median"] = 1000 * float(np.median(times))
-        out["start_ms_median"] = 1000 * float(np.median(start_times))
-        out["eos_fit_ms_median"] = 1000 * float(np.median(eos_times)) if eos_times else None
+                        timed("eos", lambda: eos.fit(lm, s.image.shape[:2]))
+        for clock, suffix in (("cpu", ""), ("wall", "_wall")):
+            t = times[clock]
+            out["fit_ms_median" + suffix] = 1000 * float(np.median(t["fit"]))
+            out["start_ms_median" + suffix] = 1000 * float(np.median(t["start"]))
+            out["eos_fit_ms_median" + suffix] = 1000 * float(np.median(t["eos"])) if t["eos"] else None
+        if out["eos_fit_ms_median"]:
+            out["fit_over_eos"] = out["fit_ms_median"] / out["eos_fit_ms_median"]
         out["fit_stages_timed"] = 5
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))
 

@@ -206,7 +206,8 @@ def _cmd_train(args):
 
     start = time.perf_counter()
     model, _ = _model(args, config, default=_dataset_model(args.data))
-    samples, targets = load_training_set(args.data, args.targets, model=model)
+    # The images stay in their files, read when needed: memory does not grow with the set.
+    samples, targets = load_training_set(args.data, args.targets, model=model, hold_images=False)
     # With each face detector's box correction (for photos) and the baselines' lambdas (for evaluate).
     fitter, report = train_complete_fitter(model, samples, targets, config,
                                            baselines=regularised_methods(config.evaluation.methods))
