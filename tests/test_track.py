@@ -115,6 +115,39 @@ def test_a_low_rank_stage_of_full_rank_is_the_stage():
     assert LowRankRegressor.of(stage, 8) is stage
 
 
+def test_the_failure_checks_features_are_their_definitions():
+    from types import SimpleNamespace
+
+    from d3dmm.track.tracker import FrameFit, Tracker, stage_steps
+
+    rng = np.random.default_rng(7)
+    fitted = np.full((68, 2), np.nan)
+    fitted[17:] = rng.uniform(-20, 330, size=(51, 2))  # a few outside the 320 x 240 image
+    detected = fitted + rng.normal(0, 3, size=fitted.shape)
+    detected[30:34] = np.nan
+    previous = WeakPerspectivePose.from_euler(0.3, 10.0, -5.0, 2.0, tx=150, ty=120)
+    now = WeakPerspectivePose.from_euler(0.35, 14.0, -3.0, 1.0, tx=152, ty=121)
+    history = np.array([previous.full_vector, now.full_vector - [0, 0.01, 0.02, 0, 0, 0, 0], now.full_vector])
+    estimates = rng.normal(0, 5, size=(5, 60, 2))
+    steps = stage_steps(estimates, 96)
+    tracker = SimpleNamespace(previous=FrameFit(0, "tracked", raw_pose=previous))
+    features = Tracker._features(tracker, detected, fitted, steps, SimpleNamespace(history_pose=history, pose=now),
+                                 (240, 320))
+    known = fitted[17:]
+    both = np.isfinite(detected).all(axis=1) & np.isfinite(fitted).all(axis=1)
+    size = np.ptp(known, axis=0).max()
+    delta = now.rotation @ previous.rotation.T
+    expected = [np.sqrt(np.mean(np.sum((estimates[4] - estimates[3]) ** 2, axis=1))) / 96,
+                np.sqrt(np.mean(np.sum((detected[both] - fitted[both]) ** 2, axis=1))) / size,
+                np.linalg.norm(history[2, 1:4] - history[1, 1:4]),
+                np.degrees(np.arccos((np.trace(delta) - 1) / 2)), abs(now.log_scale - previous.log_scale),
+                np.sqrt(np.mean(np.sum((estimates[1] - estimates[0]) ** 2, axis=1))) / 96,
+                np.mean((known < 0).any(axis=1) | (known[:, 0] >= 320) | (known[:, 1] >= 240))]
+    assert len(features) == len(FEATURES) and 0 < expected[-1] < 1
+    np.testing.assert_allclose(features, expected, rtol=1e-12, atol=1e-12)
+    assert len(steps) == 4
+
+
 def test_the_perspective_pose_recovers_a_known_head_pose():
     rng = np.random.default_rng(5)
     points = rng.normal(0, 40, size=(40, 3))

@@ -83,6 +83,7 @@ class Fitter:
         # fitter's own detector (None: every stage); see default().
         self.foreign_stages = None
         self._constants = cascade.prepare(model)
+        self._landmark_sub = None  # (model, its landmark submodel), made on the first warm start
 
     @classmethod
     def default(cls, progress=True):
@@ -306,13 +307,24 @@ class Fitter:
             raise ValueError(f"alpha: expected at most {self.model.n_components} finite values, got {alpha.size}")
         start = np.zeros(k)
         start[: min(k, alpha.size)] = alpha[:k] / self.model.std[: min(k, alpha.size)]
-        projected = FitResult(alpha, pose, self.model, np.full((N_LANDMARKS, 2), np.nan)).landmarks
+        projected = self._projected_landmarks(alpha, pose)
         _on_image(projected, image, "pose")  # a start far off the image has nothing to fit
         if landmarks is None:
             landmarks = projected
         else:
             landmarks = _on_image(check_landmarks(landmarks, infinite=_INFINITE_LANDMARKS), image, "landmarks")
         return self._run(image, start, pose, landmarks)
+
+    def _projected_landmarks(self, alpha, pose):
+        """(68, 2) px: the model's landmark vertices for ``alpha`` (mm) projected by ``pose`` (NaN where it
+        defines none), as ``FitResult(alpha, pose, ...).landmarks`` with ``jaw="vertices"``; the landmark
+        submodel made once (a warm start runs per video frame)."""
+        if self._landmark_sub is None or self._landmark_sub[0] is not self.model:
+            self._landmark_sub = (self.model, self.model.landmark_submodel())
+        sub = self._landmark_sub[1]
+        out = np.full((N_LANDMARKS, 2), np.nan)
+        out[sub.indices] = pose.project(sub.shape(alpha))
+        return out
 
     def _run(self, image, alpha_std, pose, landmarks, started=False):
         """The cascade from ``alpha_std``, ``pose``; ``started``: that is the start from ``landmarks``

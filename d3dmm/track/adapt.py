@@ -14,6 +14,7 @@ settles over the frames, :mod:`d3dmm.track.identity`).
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.blas import dger
 
 from d3dmm.track.lowrank import OutputSubset
 
@@ -22,8 +23,10 @@ class OnlineRidge:
     """Ridge regression without bias, ``y ~ z @ coef``, updated one sample at a time.
 
     Keeps ``A^-1 = (Z^T Z + lam I)^-1`` and ``B = Z^T Y``; :meth:`partial_fit` applies the
-    Sherman-Morrison formula per row, ``A^-1 <- A^-1 - (A^-1 z)(A^-1 z)^T / (1 + z^T A^-1 z)``,
-    which equals the batch solution :func:`d3dmm.optim.ridge.solve` ``(Z^T Z, Z^T Y, lam)``.
+    Sherman-Morrison formula per row, ``A^-1 <- A^-1 - u u^T / (1 + z^T u)`` with ``u = A^-1 z``,
+    and moves the coefficients ``A^-1 B`` with it, ``coef <- coef + u (y - z^T coef) / (1 + z^T u)``
+    (recursive least squares: the same algebra, without multiplying by the whole inverse), which
+    equals the batch solution :func:`d3dmm.optim.ridge.solve` ``(Z^T Z, Z^T Y, lam)``.
 
     Parameters
     ----------
@@ -48,12 +51,17 @@ class OnlineRidge:
         if z.shape[1] != self.inverse_.shape[0] or y.shape != (len(z), self.rhs_.shape[1]):
             raise ValueError(f"online ridge: expected z (n, {self.inverse_.shape[0]}) and y (n, {self.rhs_.shape[1]}), "
                              f"got {z.shape} and {y.shape}")
-        inv = self.inverse_
-        for row in z:
+        inv, coef = self.inverse_, self.coef_
+        for row, target in zip(z, y):
             u = inv @ row
-            inv -= np.outer(u, u) / (1.0 + row @ u)
+            gain = 1.0 / (1.0 + row @ u)
+            coef += np.outer(gain * u, target - row @ coef)
+            # In place by BLAS's rank-one update: the inverse is 748 x 748 for the default fitter, and
+            # numpy's outer product, division and subtraction passed over it several times (7x the
+            # time). Its transpose is the Fortran-ordered view of the same memory; u u^T is symmetric.
+            inv = dger(-gain, u, u, a=inv.T, overwrite_a=True).T
+        self.inverse_ = inv
         self.rhs_ += z.T @ y
-        self.coef_ = inv @ self.rhs_
         self.n_samples_ += len(z)
         return self
 
@@ -96,6 +104,7 @@ class AdaptiveStage:
         self.base, self.n_shape, self.n_landmarks, self.channels = base, int(n_shape), int(n_landmarks), int(channels)
         self.keep = keep
         self.ridge = ridge or OnlineRidge(self.n_landmarks * (self.channels + 2), 6, lam)
+        self._pose_base = None  # the trained stage's pose outputs alone, for learn (made on first use)
 
     def correction(self, x):
         """(..., 6): the learned pose correction at features ``x``."""
@@ -117,5 +126,9 @@ class AdaptiveStage:
     def learn(self, x, target):
         """One frame's samples: features ``x (n, d)`` at starts near a confident fit and ``target (n, 6)``,
         the pose update that reaches it; the ridge learns what the trained stage misses."""
-        miss = np.atleast_2d(target) - np.atleast_2d(self.base.predict(x))[:, self.n_shape:]
+        if self._pose_base is None:
+            # Its 6 pose columns alone (OutputSubset), unless the base already is a narrowed copy.
+            pose = np.arange(len(self.base.b)) >= self.n_shape
+            self._pose_base = self.base if isinstance(self.base, OutputSubset) else OutputSubset(self.base, pose)
+        miss = np.atleast_2d(target) - np.atleast_2d(self._pose_base.predict(x))[:, self.n_shape:]
         self.ridge.partial_fit(pooled(x, self.n_landmarks, self.channels), miss)

@@ -56,7 +56,11 @@ class FailureCheck:
         return expit(z @ self.coef + self.intercept)
 
     def failed(self, features):
-        return bool(self.probability(features) > self.threshold)
+        return self.refuses(self.probability(features))
+
+    def refuses(self, probability):
+        """Whether a fit of failure ``probability`` (:meth:`probability`) is refused: above the threshold."""
+        return bool(probability > self.threshold)
 
     def save(self, path):
         meta = {"format_version": CHECK_FORMAT_VERSION, "features": list(FEATURES), "threshold": self.threshold,

@@ -32,6 +32,7 @@ class RunningIdentity:
         self.n = 0
         self._mean = np.zeros(self.n_shape)
         self._m2 = np.zeros(self.n_shape)
+        self._posterior = None  # (key, mean, std): the tracker reads them several times a frame
 
     def add(self, alpha_std):
         """Take one frame's fitted coefficients ``(n_shape,)`` (std units)."""
@@ -40,6 +41,7 @@ class RunningIdentity:
         delta = x - self._mean
         self._mean += delta / self.n
         self._m2 += delta * (x - self._mean)
+        self._posterior = None
 
     @property
     def frame_var(self):
@@ -47,20 +49,28 @@ class RunningIdentity:
         var = self._m2 / max(self.n - 1, 1)
         return np.maximum(var, self.min_frame_std**2)
 
+    def _mean_std(self):
+        """The posterior's ``(mean, std, max std)``, made once per state (reset by :meth:`add`)."""
+        key = (self.n, self.min_frame_std)
+        if self._posterior is None or self._posterior[0] != key:
+            w = self.n / self.frame_var
+            std = 1.0 / np.sqrt(1.0 + w)
+            self._posterior = (key, w * self._mean / (1.0 + w), std, float(std.max()))
+        return self._posterior[1:]
+
     @property
     def mean(self):
         """(n_shape,) float, std units: the posterior mean."""
-        w = self.n / self.frame_var
-        return w * self._mean / (1.0 + w)
+        return self._mean_std()[0].copy()
 
     @property
     def std(self):
         """(n_shape,) float, std units: the posterior standard deviation."""
-        return 1.0 / np.sqrt(1.0 + self.n / self.frame_var)
+        return self._mean_std()[1].copy()
 
     @property
     def settled(self):
-        return self.n >= self.min_frames and float(self.std.max()) <= self.settle_std
+        return self.n >= self.min_frames and self._mean_std()[2] <= self.settle_std
 
     def state(self):
         """A JSON-serialisable record (frames, mean, std, settled)."""

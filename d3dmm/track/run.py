@@ -12,6 +12,7 @@ after an interruption keeps every row up to the last checkpoint and goes on from
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -34,7 +35,8 @@ def _row(fit):
         return [str(fit.index)] + [""] * 6 + ["1"] + [""] * 136
     yaw, pitch, roll = fit.pose.euler
     values = [yaw, pitch, roll, fit.pose.tx, fit.pose.ty, fit.pose.scale]
-    lm = ["" if not np.isfinite(v) else f"{v:.3f}" for v in fit.landmarks.reshape(-1)]
+    # Python floats: numpy's per-element isfinite and formatting cost most of a row's time.
+    lm = [f"{v:.3f}" if math.isfinite(v) else "" for v in fit.landmarks.reshape(-1).tolist()]
     return [str(fit.index)] + [f"{v:.4f}" for v in values] + [str(int(fit.status == "redetected"))] + lm
 
 

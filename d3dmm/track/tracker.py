@@ -21,13 +21,15 @@ frame from landmarks, as trained, they do not drift.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from d3dmm.core.contour import CandidateTable, contour_candidates
 from d3dmm.core.landmarks import JAW
 from d3dmm.fit.canonical import box_frame, landmark_box
-from d3dmm.fit.cascade import to_canonical_pose
+from d3dmm.fit.cascade import Cascade, to_canonical_pose
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.optim import descent
 from d3dmm.track.adapt import AdaptiveStage
@@ -73,6 +75,31 @@ class FrameFit:
     features: np.ndarray | None = None
     settled: bool = False
     detector_steps: list | None = None
+
+
+@dataclass(eq=False)
+class SourceKeepingCascade(Cascade):
+    """A cascade that keeps the feature source of the last canonical image it sampled
+    (``last_source``): the online adaptation samples a frame's canonical image again right after
+    its fit, and binning it anew cost 0.3-0.4 ms of an adapted frame's 4-5 ms."""
+
+    last_source: object = field(default=None, repr=False)
+
+    def feature_image(self, canonical, compact=False):
+        self.last_source = super().feature_image(canonical, compact)
+        return self.last_source
+
+
+def stage_steps(estimates, size):
+    """Each stage's step of the landmark detector: the RMS point move between consecutive
+    ``estimates`` (the start, then after each stage; (L, 2) canonical px), of its face ``size``.
+
+    Returns
+    -------
+    list of float
+    """
+    moves = np.diff(np.asarray(estimates, dtype=float), axis=0)
+    return (np.sqrt(np.einsum("tlk,tlk->t", moves, moves) / moves.shape[1]) / size).tolist()
 
 
 def detected_box(fitter, face_detector, image):
@@ -155,6 +182,7 @@ class Tracker:
         self.identity = identity or RunningIdentity(c.n_shape)
         self.smooth = smooth if smooth is not None else PoseFilter()
         self._defined = self.model.defined_landmarks
+        self._shape_std = self.model.std[: c.n_shape]
         sub = self.model.landmark_submodel(self._defined, c.n_shape)
         self._lm_mean, self._lm_basis = sub.mean, sub.standardised_basis()
         self._pose_rows = ~np.isin(self._defined, JAW)  # the jaw's vertices are not where the outline is seen
@@ -162,12 +190,13 @@ class Tracker:
         self._fitter = fitter
         if adapt:
             self.adaptive = AdaptiveStage(c.stages[-1], c.n_shape, len(c.landmarks), c.features.channels)
-            self._fitter = self._with_stages(fitter, [*c.stages[:-1], self.adaptive])
+            self._fitter = self._with_stages(fitter, [*c.stages[:-1], self.adaptive], keep_source=True)
         keep = np.zeros(c.n_shape + 6, bool)
         keep[c.n_shape:] = True
         # Pose-only stages computing their 6 pose columns alone (OutputSubset), adaptive ones masked.
         self._pose_only = self._with_stages(self._fitter, [s.masked(keep) if isinstance(s, AdaptiveStage) else
-                                                           OutputSubset(s, keep) for s in self._fitter.cascade.stages])
+                                                           OutputSubset(s, keep) for s in self._fitter.cascade.stages],
+                                            keep_source=adapt)
         self._rng = np.random.default_rng(seed)
         self.adapt_samples = int(adapt_samples)
         self.previous = None  # the last FrameFit that found the face
@@ -175,9 +204,15 @@ class Tracker:
         self._settled_shape = None
 
     @staticmethod
-    def _with_stages(fitter, stages):
+    def _with_stages(fitter, stages, keep_source=False):
+        """A shallow copy of ``fitter`` whose cascade has ``stages`` (a :class:`SourceKeepingCascade`
+        with ``keep_source``)."""
         out = copy.copy(fitter)
-        out.cascade = replace(fitter.cascade, stages=list(stages))
+        if keep_source:
+            parts = {f.name: getattr(fitter.cascade, f.name) for f in fields(Cascade)}
+            out.cascade = SourceKeepingCascade(**{**parts, "stages": list(stages)})
+        else:
+            out.cascade = replace(fitter.cascade, stages=list(stages))
         return out
 
     # -- per frame -------------------------------------------------------------
@@ -196,7 +231,7 @@ class Tracker:
                     fit = self._fit(index, image, *self._follow(image), "tracked")
             except ValueError:  # the start left the image, too few landmarks on it
                 fit = None
-            if fit is not None and self.check is not None and self.check.failed(fit.features):
+            if fit is not None and self._refused(fit):
                 fit = None
         if fit is None:
             fit = self._redetect(index, image)
@@ -215,6 +250,10 @@ class Tracker:
         self.previous = fit
         return fit
 
+    def _refused(self, fit):
+        """Whether the failure check refuses ``fit`` (its probability, computed once in :meth:`_fit`)."""
+        return self.check is not None and self.check.refuses(fit.failure_probability)
+
     def _skips_detector(self):
         """Whether this frame starts from the last one's fit instead of the landmark detector's."""
         return (self.detect_every > 1 and self.identity.settled and self.previous.status == "tracked"
@@ -228,15 +267,12 @@ class Tracker:
             raise ValueError("previous landmarks incomplete")
         frame = box_frame(landmark_box(previous), d.size, d.margin)
         source = d.features.source(frame.warp(image))
-        x = d.mean_shape  # from the previous landmarks the later stages move too little (they drift)
-        steps = []
+        xs = [d.mean_shape]  # from the previous landmarks the later stages move too little (they drift)
         for stage in d.stages[: self.detector_stages]:
-            moved = descent.step(x, stage, d.sample(source, x))
-            steps.append(float(np.sqrt(np.mean(np.sum((moved - x) ** 2, axis=1)))) / d.size)
-            x = moved
+            xs.append(descent.step(xs[-1], stage, d.sample(source, xs[-1])))
         out = np.full((68, 2), np.nan)
-        out[d.indices] = frame.to_image(x)
-        return out, steps
+        out[d.indices] = frame.to_image(xs[-1])
+        return out, stage_steps(xs, d.size)
 
     def _redetect(self, index, image):
         """A fresh start from the face detector's best face (``lost`` when it finds none or the fit fails)."""
@@ -245,7 +281,7 @@ class Tracker:
             return FrameFit(index, "lost")
         d = self.detector
         frame, history = d.run(image, box)
-        steps = [float(np.sqrt(np.mean(np.sum((b - a) ** 2, axis=1)))) / d.size for a, b in zip(history, history[1:])]
+        steps = stage_steps(history, d.size)
         landmarks = np.full((68, 2), np.nan)
         landmarks[d.indices] = frame.to_image(history[-1])
         self.previous = None  # no jump features against a face it lost
@@ -253,7 +289,7 @@ class Tracker:
             fit = self._fit(index, image, landmarks, steps, "redetected")
         except ValueError:
             return FrameFit(index, "lost")
-        if self.check is not None and self.check.failed(fit.features):
+        if self._refused(fit):
             return FrameFit(index, "lost", failure_probability=fit.failure_probability, features=fit.features)
         return fit
 
@@ -261,20 +297,24 @@ class Tracker:
         """The cascade from the detected landmarks (pose-only once the identity settled), or from
         ``start`` (a pose) with ``landmarks`` its anchor (None: its own projected landmarks)."""
         f = self.fitter
-        model = self.model
+        std = self._shape_std
         if self.identity.settled:
             alpha_std = self.identity.mean
             if start is not None:
                 pose = start
             else:
                 points = self._outline_points(alpha_std)
-                rows = np.isfinite(landmarks[self._defined]).all(axis=1)
-                pose = fit_pose(points[rows], landmarks[self._defined][rows])
-            result = self._pose_only.fit_from(image, alpha_std * model.std[: self.n_shape], pose, landmarks)
+                defined = landmarks[self._defined]
+                rows = np.isfinite(defined).all(axis=1)
+                pose = fit_pose(points[rows], defined[rows])
+            ran = self._pose_only
         else:
             alpha_std, pose = f.initial_estimate(landmarks)
-            result = self._fitter.fit_from(image, alpha_std * model.std[: self.n_shape], pose, landmarks)
-        alpha_std = result.alpha[: self.n_shape] / model.std[: self.n_shape]
+            ran = self._fitter
+        if isinstance(ran.cascade, SourceKeepingCascade):
+            ran.cascade.last_source = None  # none but this fit's
+        result = ran.fit_from(image, alpha_std * std, pose, landmarks)
+        alpha_std = result.alpha[: self.n_shape] / std
         landmarks = result.initial_landmarks
         fitted = np.full((68, 2), np.nan)
         fitted[self._defined] = result.pose.project(self._shape(alpha_std))
@@ -284,24 +324,30 @@ class Tracker:
         if self.check is not None:
             fit.failure_probability = float(self.check.probability(features))
         fit._result = result
+        # The canonical image's feature source the fit sampled, where the cascade keeps it (adaptation).
+        fit._source = getattr(ran.cascade, "last_source", None)
         return fit
 
     def _outline_points(self, alpha_std):
         """(L, 3) mm: the settled shape's landmark points, the jaw's on its outline at the last pose
         (where the detector puts them: it learned landmarks as annotated)."""
-        from d3dmm.core.contour import contour_candidates, outline_vertices
-
-        points = self._shape(alpha_std)
-        if self._settled_shape is None or self._settled_shape[0] != self.identity.n:
+        cached = self._settled_shape
+        if cached is None or not np.array_equal(cached[0], alpha_std):
+            # Made once per settled shape: its points, vertices and outline candidates (their sides
+            # found once on its vertices, as every pick would), and the rows the jaw's picks fill.
             full = np.zeros(self.model.n_components)
-            full[: self.n_shape] = alpha_std * self.model.std[: self.n_shape]
-            self._settled_shape = (self.identity.n, self.model.instance(full), contour_candidates(self.model))
-        _, vertices, candidates = self._settled_shape
+            full[: self.n_shape] = alpha_std * self._shape_std
+            vertices = self.model.instance(full)
+            table = CandidateTable.of(contour_candidates(self.model), vertices)
+            row_of = {int(i): r for r, i in enumerate(self._defined)}
+            on = np.array([int(i) in row_of for i in table.landmarks], dtype=bool)
+            rows = np.array([row_of[int(i)] for i in table.landmarks[on]], dtype=np.int64)
+            cached = self._settled_shape = (np.array(alpha_std, dtype=float), self._shape(alpha_std), vertices, table,
+                                            on, rows)
+        _, points, vertices, table, on, rows = cached
         rotation = self.previous.raw_pose.rotation if self.previous is not None else np.eye(3)
-        row_of = {int(i): r for r, i in enumerate(self._defined)}
-        for i, v in outline_vertices(candidates, vertices, rotation).items():
-            if i in row_of:
-                points[row_of[i]] = vertices[v]
+        points = points.copy()
+        points[rows] = vertices[table.pick(vertices, rotation)[on]]
         return points
 
     def _shape(self, alpha_std):
@@ -309,18 +355,22 @@ class Tracker:
 
     def _features(self, detected, fitted, detector_steps, result, shape):
         """The failure check's features (``d3dmm.track.failure.FEATURES``) of one fit."""
-        size = max(np.ptp(fitted[np.isfinite(fitted).all(axis=1)], axis=0).max(), 1.0)
-        both = np.isfinite(detected).all(axis=1) & np.isfinite(fitted).all(axis=1)
-        residual = float(np.sqrt(np.mean(np.sum((detected[both] - fitted[both]) ** 2, axis=1)))) / size
+        finite = np.isfinite(fitted).all(axis=1)
+        known = fitted[finite]
+        size = max(float((known.max(axis=0) - known.min(axis=0)).max()), 1.0)
+        both = np.isfinite(detected).all(axis=1) & finite
+        diff = detected[both] - fitted[both]
+        residual = math.sqrt(float(np.einsum("ij,ij->", diff, diff)) / len(diff)) / size if len(diff) else math.nan
         h = result.history_pose
-        pose_step = float(np.linalg.norm(h[-1, 1:4] - h[-2, 1:4])) if len(h) > 1 else 0.0
+        pose_step = math.dist(h[-1, 1:4], h[-2, 1:4]) if len(h) > 1 else 0.0
         rot_jump = scale_jump = 0.0
         if self.previous is not None and self.previous.raw_pose is not None:
-            delta = result.pose.rotation @ self.previous.raw_pose.rotation.T
-            rot_jump = float(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+            # trace(R1 R0^T), the cosine of the rotation between them, as the elementwise sum.
+            cos = (float(np.einsum("ij,ij->", result.pose.rotation, self.previous.raw_pose.rotation)) - 1) / 2
+            rot_jump = math.degrees(math.acos(min(max(cos, -1.0), 1.0)))
             scale_jump = abs(result.pose.log_scale - self.previous.raw_pose.log_scale)
-        known = fitted[np.isfinite(fitted).all(axis=1)]
-        outside = float(np.mean((known < 0).any(axis=1) | (known[:, 0] >= shape[1]) | (known[:, 1] >= shape[0])))
+        off = (known < 0).any(axis=1) | (known[:, 0] >= shape[1]) | (known[:, 1] >= shape[0])
+        outside = np.count_nonzero(off) / len(off)  # the fraction (np.mean's overhead is most of this line's)
         return np.array([detector_steps[-1], residual, pose_step, rot_jump, scale_jump, detector_steps[0], outside])
 
     # -- adaptation -------------------------------------------------------------
@@ -331,8 +381,8 @@ class Tracker:
                 return
         c = self._fitter.cascade
         result = fit._result
-        frame = c.frame(result.history[0][1])
-        hog = c.feature_image(frame.warp(image))
+        frame = c.frame(result.history[0][1])  # the fit's own canonical frame (its start pose's)
+        hog = fit._source if fit._source is not None else c.feature_image(frame.warp(image))
         lm_c = frame.to_canonical(result.initial_landmarks[c.landmarks])
         goal = np.concatenate([result.alpha[: self.n_shape] / self.model.std[: self.n_shape],
                                to_canonical_pose(result.pose, frame).vector])
