@@ -22,9 +22,11 @@ two group pictures composed here from their faces (hand-labelled boxes: each fac
 moved with it; flipped copies beside the originals, at 30 to 200 px on scikit-image's face-free
 photos), recall of the faces from 30 px at IoU 0.4 and false detections per photo, with 17
 face-free photos of scikit-image, and the threshold curve they give; ``ms_per_face_1080p_outputs``
-(detection, fitting and writing the default outputs of the full-HD photo, per face) and the
+(detection, fitting and writing the default outputs of the full-HD photo, per face; the median
+of ``REPEATS`` runs, as ``ms_per_face_1080p``) and the
 24-face group picture's seconds (detection, fitting, writing); ``first_call_s`` (full mode: a
-``d3dmm fit`` with the default-fitter cache empty). Prints one JSON line.
+``d3dmm fit`` with the default-fitter cache empty). The times per face and the group's are
+the process's CPU time on one core (:func:`cpu_seconds`). Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -40,8 +42,16 @@ from pathlib import Path
 
 import numpy as np
 
+def cpu_seconds():
+    """The process's CPU time, s: the times per face are measured pinned to one CPU with every
+    thread pool at 1, so this is one core's work, whatever else the machine runs (wall time on a
+    shared machine moved the 1080p figures by half between runs)."""
+    return time.process_time()
+
+
 PHOTOS = {"lenna": "lenna.png", "einstein": "einstein.jpg", "breakingbad": "breakingbad.jpg", "takeo": "takeo.ppm"}
 MATCH_NME = 0.25  # a fitted face is the annotated one when its landmarks are this close
+REPEATS = 5  # runs of the 1080p timings, their median reported
 
 
 def fetch_photos(cache):
@@ -98,10 +108,10 @@ def compare_detectors(folder, photos, no_face):
         found = {k: any(covers(f.box, annotation(folder, k)) for f in detector.detect(img)) for k, img in photos.items()}
         false = sum(len(detector.detect(img)) for img in no_face)
         detector.detect(photos["breakingbad"])
-        t0 = time.perf_counter()
+        t0 = cpu_seconds()
         detector.detect(photos["breakingbad"])
         out[name] = {"annotated_found": f"{sum(found.values())}/{len(found)}", "missed": [k for k, v in found.items() if not v],
-                     "false_positives_no_face_photos": false, "ms_1080p": round(1000 * (time.perf_counter() - t0), 1)}
+                     "false_positives_no_face_photos": false, "ms_1080p": round(1000 * (cpu_seconds() - t0), 1)}
     return out
 
 
@@ -281,10 +291,10 @@ def photo_seconds(fitter, image, out):
     from d3dmm.cli.fit_outputs import write_photo
     from d3dmm.fit.result import DEFAULT_OUTPUTS
 
-    t0 = time.perf_counter()
+    t0 = cpu_seconds()
     faces = fitter.fit_faces(image)
     write_photo(out, image, faces, DEFAULT_OUTPUTS, {"image": "bench"}, fitter.face_detector.name)
-    return len(faces), time.perf_counter() - t0
+    return len(faces), cpu_seconds() - t0
 
 
 def main():
@@ -333,9 +343,9 @@ def main():
             image = read_image(folder / file)
             truth = annotation(folder, name)
             fitter.fit_faces(image)  # warm caches once
-            t0 = time.perf_counter()
+            t0 = cpu_seconds()
             faces = fitter.fit_faces(image)
-            seconds = time.perf_counter() - t0
+            seconds = cpu_seconds() - t0
             scored = [(nme(r.initial_landmarks, truth), face, r) for face, r in faces]
             best = min(scored, key=lambda t: t[0])
             for _, r in faces:
@@ -375,13 +385,17 @@ def main():
                 pass
         out["no_face_photo"] = "no face found" if not no_face else f"a face was found in {', '.join(no_face)}"
         big = cv2.resize(read_image(folder / "breakingbad.jpg"), (1920, 1080))
-        t0 = time.perf_counter()
-        faces = fitter.fit_faces(big)
-        out["ms_per_face_1080p"] = round(1000 * (time.perf_counter() - t0) / len(faces), 2)
+        # The 1080p figures: the median of REPEATS runs (one run moved by a tenth on a busy machine).
+        fits = []
+        for _ in range(REPEATS):
+            t0 = cpu_seconds()
+            faces = fitter.fit_faces(big)
+            fits.append((cpu_seconds() - t0) / len(faces))
+        out["ms_per_face_1080p"] = round(1000 * float(np.median(fits)), 2)
         with tempfile.TemporaryDirectory() as tmp:
             photo_seconds(fitter, big, Path(tmp) / "warm")  # the pictures' first render loads open3d
-            n, seconds = photo_seconds(fitter, big, Path(tmp) / "big")
-            out["ms_per_face_1080p_outputs"] = round(1000 * seconds / n, 1)
+            runs = [photo_seconds(fitter, big, Path(tmp) / f"big{k}") for k in range(REPEATS)]
+            out["ms_per_face_1080p_outputs"] = round(1000 * float(np.median([seconds / n for n, seconds in runs])), 1)
             n, seconds = photo_seconds(fitter, group, Path(tmp) / "group")
             out["group_faces"], out["group_faces_labelled"], out["group_s"] = n, len(group_boxes), round(seconds, 2)
     images = out["images"].values()

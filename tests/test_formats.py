@@ -408,3 +408,18 @@ def test_pts_with_undefined_landmarks_keeps_the_indices(tmp_path):
     half[20, 0] = np.nan  # one coordinate only: not an undefined landmark
     with pytest.raises(ValueError, match="cannot be written"):
         write_pts(tmp_path / "b.pts", half, allow_nan=True)
+
+
+def test_json_files_put_a_list_of_scalars_on_one_line_and_a_row_of_numbers_a_line(tmp_path):
+    from d3dmm.io.fileio import write_json
+
+    obj = {"b": {"alpha": [0.5, float("nan"), 2], "empty": [], "none": {}}, "a": [[1.0, 2.0], [3.0, None]],
+           "c": [{"k": "], ["}, [1, [2]]], "s": "x"}
+    write_json(tmp_path / "x.json", obj)
+    text = (tmp_path / "x.json").read_text()
+    assert json.loads(text) == {"a": [[1.0, 2.0], [3.0, None]], "b": {"alpha": [0.5, None, 2], "empty": [], "none": {}},
+                                "c": [{"k": "], ["}, [1, [2]]], "s": "x"}
+    assert text == ('{\n  "a": [\n    [1.0, 2.0],\n    [3.0, null]\n  ],\n'
+                    '  "b": {\n    "alpha": [0.5, null, 2],\n    "empty": [],\n    "none": {}\n  },\n'
+                    '  "c": [\n    {\n      "k": "], ["\n    },\n    [\n      1,\n      [2]\n    ]\n  ],\n'
+                    '  "s": "x"\n}\n')

@@ -93,6 +93,32 @@ def test_the_cnn_check_drops_a_patch_the_hog_detector_takes_for_a_face():
     assert 150 < (x0 + x1) / 2 < 300 and 60 < (y0 + y1) / 2 < 200 and checked[0].score > 1.0
 
 
+
+def test_a_face_keeps_the_first_searchs_box_where_only_the_second_scores_it_above_the_threshold():
+    from d3dmm.fit.face_detector import DLIB_SEARCH_MARGIN, DLIB_THRESHOLD, DlibFaceDetector
+
+    class Searches:
+        """dlib's HOG detector's answers, per search: the first (the photo shrunk to 1024 px wide)
+        scores a face -0.15 and a patch -0.15; the second scores the face 0.02 in a box 10 px off."""
+
+        thresholds = []
+
+        def run(self, image, upsample, threshold):
+            self.thresholds.append(threshold)
+            s = image.shape[1] / 1920
+            found = ([((600, 300, 800, 500), -0.15), ((100, 100, 300, 300), -0.15)] if image.shape[1] == 1024
+                     else [((610, 290, 810, 490), 0.02), ((100, 100, 300, 300), -0.15)])
+            found = [(b, score) for b, score in found if score >= threshold]
+            rects = [dlib.rectangle(*(round(v * s) for v in b[:2]), *(round(v * s) - 1 for v in b[2:])) for b, _ in found]
+            return rects, [score for _, score in found], [0] * len(found)
+
+    detector = DlibFaceDetector(confident=None)
+    detector._detector = Searches()
+    faces = detector.detect(np.zeros((1080, 1920), np.uint8))
+    assert Searches.thresholds == [DLIB_THRESHOLD - DLIB_SEARCH_MARGIN] * 2
+    assert len(faces) == 1 and faces[0].score == 0.02  # the patch, -0.15 in both, is left out
+    assert faces[0].box == pytest.approx((600, 300, 800, 500), abs=1.0)  # the first search's box
+
 # -- measures -------------------------------------------------------------------------------
 def test_box_matching_counts_hits_and_false_detections():
     assert box_iou((0, 0, 10, 10), (5, 0, 15, 10)) == pytest.approx(50 / 150)

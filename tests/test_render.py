@@ -24,6 +24,18 @@ def test_sphere_depth_matches_analytic():
     assert not r.mask[outside].any() and np.isnan(r.depth[outside]).all()
 
 
+def test_a_moved_renderer_renders_as_one_built_where_it_was_moved():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    v, shift = sphere.vertices + [40.0, 40.0, 500.0], np.array([7.5, -4.25, 3.0])
+    base = MeshRenderer(v, sphere.faces)
+    before = base.render(120, 140, 2.0)
+    moved, built = base.moved(shift).render(120, 140, 2.0), MeshRenderer(v + shift, sphere.faces).render(120, 140, 2.0)
+    assert np.array_equal(moved.pixels, built.pixels) and len(moved.pixels) > 1000
+    np.testing.assert_allclose(moved.hit_depth, built.hit_depth, atol=1e-4)
+    np.testing.assert_allclose(moved.hit_colour, built.hit_colour, atol=1e-6)
+    again = base.render(120, 140, 2.0)  # the original stays where it was
+    assert np.array_equal(again.pixels, before.pixels) and np.array_equal(again.hit_depth, before.hit_depth)
+
 def test_barycentrics_reconstruct_hit_points():
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
     v = sphere.vertices + [40, 40, 500]

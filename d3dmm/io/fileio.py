@@ -198,7 +198,8 @@ def finite_json(obj):
     if isinstance(obj, dict):
         return {k: finite_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
+        # Plain floats inline: a fit's JSON holds thousands, one call each is most of the time.
+        return [(v if math.isfinite(v) else None) if type(v) is float else finite_json(v) for v in obj]
     return obj
 
 
@@ -257,10 +258,40 @@ def save_npz(path, arrays, compress=False):
 
 def write_json(path, obj):
     """Write ``obj`` as indented JSON to ``path`` atomically, NaN and infinity as ``null``
-    (:func:`finite_json`: the file stays JSON that any reader takes)."""
-    text = json.dumps(finite_json(obj), indent=2, sort_keys=True, allow_nan=False)
+    (:func:`finite_json`: the file stays JSON that any reader takes); keys sorted, a list of
+    scalars on one line, a list of such lists a row a line (:func:`json_text`)."""
+    text = json_text(finite_json(obj))
     with atomic_path(path, suffix=".json") as tmp:
         tmp.write_text(text + "\n")
+
+
+def _json_key(key):
+    """A dict key as JSON writes it (``json.dumps`` turns numbers, booleans and None into strings)."""
+    return json.dumps(key if isinstance(key, str) else json.dumps(key))
+
+
+def json_text(obj, level=0):
+    """``obj`` as JSON text: dicts and lists holding containers indented by two spaces, keys
+    sorted, as ``json.dumps(indent=2, sort_keys=True)``; a list of scalars on one line, a list of
+    such lists (landmarks) a row a line. ``level``: the indent, in steps, of the line ``obj`` is on.
+
+    Why not ``json.dumps(indent=2)``: with an indent, Python's json encodes in pure Python, one
+    call per number and a line each (a fit's JSON, about 4000 numbers, took 25 ms); a list of
+    scalars goes to the C encoder here in one call. NaN is refused (see :func:`finite_json`).
+    """
+    pad, inner = "\n" + "  " * level, "\n" + "  " * (level + 1)
+    if isinstance(obj, dict):
+        if not obj:
+            return "{}"
+        items = (_json_key(k) + ": " + json_text(v, level + 1) for k, v in sorted(obj.items()))
+        return "{" + inner + ("," + inner).join(items) + pad + "}"
+    if isinstance(obj, (list, tuple)) and any(isinstance(v, (dict, list, tuple)) for v in obj):
+        if all(isinstance(v, (list, tuple)) and not any(isinstance(x, (str, dict, list, tuple)) for x in v) for v in obj):
+            # Rows of numbers (landmarks, a history): one encoder call, a row a line.
+            rows = json.dumps(obj, allow_nan=False)[1:-1].replace("], [", "]," + inner + "[")
+            return "[" + inner + rows + pad + "]"
+        return "[" + inner + ("," + inner).join(json_text(v, level + 1) for v in obj) + pad + "]"
+    return json.dumps(obj, allow_nan=False)
 
 
 def write_text(path, text):

@@ -8,6 +8,7 @@ correspondence, as in FRGC's range and colour images.
 
 from __future__ import annotations
 
+import copy
 import functools
 from dataclasses import dataclass
 
@@ -169,6 +170,17 @@ class MeshRenderer:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(local), o3d.core.Tensor(self.triangles.astype(np.uint32)))
         self._normals = None
+
+    def moved(self, shift_mm):
+        """The same mesh moved by ``shift_mm`` (3,) in the camera frame: a renderer sharing this
+        one's ray-casting scene and normals (building the scene, about 8 ms for 12k triangles, is
+        most of a face-sized render's time)."""
+        out = copy.copy(self)
+        shift = np.asarray(shift_mm, dtype=float)
+        out._normals = self.normals
+        out.vertices = self.vertices + shift
+        out.offset = self.offset + shift
+        return out
 
     @property
     def normals(self):
