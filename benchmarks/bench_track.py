@@ -42,8 +42,13 @@ from threadpoolctl import threadpool_limits
 
 
 def pin_one_core():
+    """Pin the process to one CPU, OpenCV's thread pool to one thread (the tracking thread's CPU
+    time would not count the pool's workers); the numpy pools are limited where the runs are."""
+    import cv2
+
     cpus = sorted(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpus[-1]})
+    cv2.setNumThreads(1)
     return cpus[-1]
 
 
