@@ -88,7 +88,8 @@ class Cascade:
         (0 where an initial landmark is unknown)."""
         points, visible = self.project(constants, params)
         d = self.features.at(hog, points)
-        d[~visible] = 0.0
+        if not visible.all():
+            d[~visible] = 0.0
         residual = (initial_landmarks - points) / self.size
         residual[np.isnan(residual)] = 0.0  # nan_to_num's own checks cost as much as the rest here
         return np.concatenate([d.reshape(-1), residual.reshape(-1)])

@@ -10,6 +10,7 @@ bins, cell means), and the tests check the cells against it.
 
 from __future__ import annotations
 
+import functools
 import threading
 
 import cv2
@@ -81,6 +82,13 @@ def _channel_buffer(size):
     return buf
 
 
+@functools.lru_cache(maxsize=16)
+def _corner_grid(n_cells, cell_px, row):
+    """(n + 1, n + 1) int: the flat offsets of a point's cell corners from its first, rows ``row`` long."""
+    offsets = np.arange(n_cells + 1) * cell_px
+    return offsets[:, None] * row + offsets[None, :]
+
+
 class HogImage:
     """One image's binned gradients, ready to give cells anywhere.
 
@@ -125,18 +133,21 @@ class HogImage:
         points = np.asarray(points, dtype=float)
         h, w = self.shape
         half = n_cells * cell_px / 2.0
-        offsets = np.arange(n_cells + 1) * cell_px
-        x_edges = np.rint(points[:, 0:1] - half + 0.5).astype(int) + offsets
-        y_edges = np.rint(points[:, 1:2] - half + 0.5).astype(int) + offsets
+        span = n_cells * cell_px
+        first = np.rint(points - half + 0.5).astype(int)  # (L, 2): each point's first cell edges, x and y
         # Most fits keep every cell inside the image: then each holds cell_px^2 pixels, and the
-        # clipping and per-cell areas (a third of this method's time) are skipped.
-        inside = x_edges[:, 0].min() >= 0 and y_edges[:, 0].min() >= 0 and x_edges[:, -1].max() <= w \
-            and y_edges[:, -1].max() <= h
-        if not inside:
-            x_edges = np.minimum(np.maximum(x_edges, 0), w)
-            y_edges = np.minimum(np.maximum(y_edges, 0), h)
+        # clipping and per-cell areas (a third of this method's time) are skipped, and the corners'
+        # flat indices are the first corner's plus a fixed grid (a cascade stage's every landmark).
+        low, high = first.min(axis=0), first.max(axis=0)
+        inside = low.min() >= 0 and high[0] + span <= w and high[1] + span <= h
+        if inside:
+            flat = (first[:, 1] * (w + 1) + first[:, 0])[:, None, None] + _corner_grid(n_cells, cell_px, w + 1)
+        else:
+            offsets = np.arange(n_cells + 1) * cell_px
+            x_edges = np.minimum(np.maximum(first[:, 0:1] + offsets, 0), w)
+            y_edges = np.minimum(np.maximum(first[:, 1:2] + offsets, 0), h)
+            flat = y_edges[:, :, None] * (w + 1) + x_edges[:, None, :]
         # One gather of the (n_cells + 1)^2 cell corners per point, then differences.
-        flat = y_edges[:, :, None] * (w + 1) + x_edges[:, None, :]
         corners = np.take(self._rows, flat, axis=0)  # (L, n+1, n+1, 9); take beats 2-D fancy indexing
         across = corners[:, :, 1:] - corners[:, :, :-1]  # two differences rather than three sums
         sums = across[:, 1:] - across[:, :-1]
