@@ -167,8 +167,9 @@ _MAX_PLANS = 64  # per model: landmark sets differ only where points are missing
 
 def _plan(model, use, k, contour):
     """The cached :class:`_Plan` of ``model`` for the landmarks ``use`` (iBUG), ``k`` components."""
-    # The candidates by identity (their mapping is made once per model and kept), checked
-    # against the plan's own reference, which also keeps that identity from being reused.
+    # The candidates by identity (their mapping is made once per model and kept; one changed in
+    # place is not seen), checked against the plan's own reference, which also keeps that
+    # identity from being reused: hashing 17 arrays' bytes cost more than a start's Gauss-Newton step.
     key = (use.tobytes(), k, None if contour is None else id(contour))
     plans = _PLANS.setdefault(model, {})
     plan = plans.get(key)
