@@ -21,7 +21,10 @@ occlusion, blur or leaving within 5 frames; the first frame's detection not coun
 frame tracked on it again, landmarks within 0.1 of the face's size), the same with ``_adapt`` for
 online adaptation on, the same with ``_aam`` for ``--method aam`` (an AAM built from 40 renders of
 other identities, inverse compositional; its MAE on the frames where it and the per-frame fit found
-the face, ``frame_mae_deg_aam_frames`` the per-frame fit's there); the joint fit's ``joint_k3_rmse_mm``, ``joint_k5_rmse_mm``, ``single_rmse_mm``
+the face, ``frame_mae_deg_aam_frames`` the per-frame fit's there), the same with ``_aam_adapt`` for
+it with its update matrix adapted (``--method aam --adapt``, d3dmm/track/aam_adapt.py; scored on the
+frames where both AAM runs found the face, ``common_frames_aam_adapt``, the unadapted run's MAE there
+``track_mae_deg_aam_on_adapt_frames``); the joint fit's ``joint_k3_rmse_mm``, ``joint_k5_rmse_mm``, ``single_rmse_mm``
 (depth RMSE of the shape under the true pose, ``ours``) and the same ``_by_method`` (``ours_joint``,
 ``landmark_joint`` and ``mff_joint``; single views: ``ours``, ``landmark_contour``, ``mff``) on K-view sets of 8 identities (20 without ``--quick``); and ``bars`` (each
 issue bar, met or not).
@@ -240,11 +243,21 @@ def main():
         from d3dmm.track.aam_path import AAMTracker
 
         t0 = time.perf_counter()
-        aam_run = run_tracker(AAMTracker(fitter, build_test_aam(fitter.model)), images)
+        aam = build_test_aam(fitter.model)
+        aam_run = run_tracker(AAMTracker(fitter, aam), images)
         out.update(scores(*aam_run, truth, events, usable, found_all & np.isfinite(aam_run[0][:, 0]), "_aam"))
         out["frame_mae_deg_aam_frames"] = float(np.abs(frame_angles[found_all & np.isfinite(aam_run[0][:, 0])]
                                                        - true[found_all & np.isfinite(aam_run[0][:, 0])]).mean())
         out["aam_s"] = round(time.perf_counter() - t0, 1)
+        # The AAM path with its update matrix adapted, scored on the frames both AAM runs found (and the others).
+        t0 = time.perf_counter()
+        adapted_run = run_tracker(AAMTracker(fitter, aam, adapt=True), images)
+        both = found_all & np.isfinite(aam_run[0][:, 0]) & np.isfinite(adapted_run[0][:, 0])
+        out.update(scores(*adapted_run, truth, events, usable, both, "_aam_adapt"))
+        out["track_mae_deg_aam_on_adapt_frames"] = float(np.abs(aam_run[0][both] - true[both]).mean())
+        out["common_frames_aam"] = int((found_all & np.isfinite(aam_run[0][:, 0])).sum())
+        out["common_frames_aam_adapt"] = int(both.sum())
+        out["aam_adapt_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         out.update(joint_scores(fitter, 8 if args.quick else 20))
         out["joint_s"] = round(time.perf_counter() - t0, 1)

@@ -429,3 +429,65 @@ def test_evaluation_landmarker_choice(faces):
     x1, y1 = shapes[3].max(axis=0)
     points = landmarker.detect(images[3], (x0, y0, x1, y1))
     assert points.shape == (68, 2) and len(landmarker.results) == 1
+
+
+# -- online adaptation of the update matrix (d3dmm track --method aam --adapt) ---------------------
+def test_adapting_the_gradient_matrix_on_a_static_face_predicts_held_out_residual_changes_better(aam, faces):
+    from d3dmm.aam.fitters import MODE_LIMIT, compose
+    from d3dmm.aam.image import fitting_frame
+    from d3dmm.track.aam_adapt import AdaptiveUpdate, spread
+
+    images, shapes, _, _ = faces
+    # The face lit from one side: a change of its texture the appearance model does not span.
+    ramp = np.linspace(0.6, 1.2, images[0].shape[1])[None, :]
+    image, truth = np.clip(images[0] * ramp, 0, 255).astype(np.uint8), shapes[0]
+    fitter = make_fitter("icia", aam)
+    trained = {l: p["sd_t"].T.copy() for l, p in fitter._prepared.items()}
+    adaptive = AdaptiveUpdate(fitter, lam=5.0, pairs=10, seed=0)
+    frame = fitting_frame(image, truth, aam.shape.mean, len(aam.levels), aam.features)
+    rng = np.random.default_rng(7)
+    at = {}
+    for l in fitter.levels:
+        level = aam.levels[l]
+        basis = level.basis
+
+        def residual(x, level=level, l=l, basis=basis):  # the fitter's residual, projected out
+            r = fitter.sample(level, frame.levels[l], x)[0] - level.appearance_mean
+            return r - basis @ (basis.T @ r)
+
+        params = level.shape.clamp(level.shape.project(frame.to_frame(truth) * level.scale), MODE_LIMIT)
+        held_out = rng.normal(size=(30, level.shape.n_parameters)) * spread(level)
+        changes = np.array([residual(compose(level, params, -d)) - residual(params) for d in held_out])
+        at[l] = (level, residual, params, held_out, changes)
+
+    # One frame's samples are what the module says: antithetic displacements, the residual's change
+    # at the displaced warp less the gradient matrix's prediction.
+    level, residual, params, _, _ = at[0]
+    sigma = spread(level)
+    z, y = adaptive.samples(level, frame.levels[0], params, trained[0], sigma)
+    assert z.shape == (20, level.shape.n_parameters) and y.shape == (20, len(level.appearance_mean))
+    np.testing.assert_array_equal(z[:10], -z[10:])
+    d = z[3] * sigma
+    np.testing.assert_allclose(y[3], residual(compose(level, params, -d)) - residual(params) - trained[0] @ d,
+                               rtol=0, atol=1e-10)
+
+    def miss(l, sd):  # the gradient matrix's relative error on the held-out residual changes
+        _, _, _, held_out, changes = at[l]
+        return float(np.linalg.norm(changes - held_out @ sd.T) / np.linalg.norm(changes))
+
+    before = {l: miss(l, trained[l]) for l in fitter.levels}
+    for _ in range(8):  # eight frames of the static face
+        adaptive.learn(image, truth)
+    after = {l: miss(l, adaptive.gradient_matrix(l)) for l in fitter.levels}
+    for l in fitter.levels:
+        # Measured: 0.93 and 1.08 (levels 1, 0: no better than predicting no change) to 0.67 and 0.78.
+        assert after[l] < 0.8 * before[l] and after[l] < 0.8, (before, after)
+        np.testing.assert_allclose(fitter._prepared[l]["sd_t"], adaptive.gradient_matrix(l).T, rtol=0, atol=0)
+    adaptive.reset()  # back to the trained matrices
+    for l in fitter.levels:
+        np.testing.assert_array_equal(fitter._prepared[l]["sd_t"], trained[l].T)
+        np.testing.assert_array_equal(adaptive.gradient_matrix(l), trained[l])
+    # A fitter never adapted keeps the trained matrices.
+    np.testing.assert_array_equal(make_fitter("icia", aam)._prepared[0]["sd_t"], trained[0].T)
+    with pytest.raises(ValueError, match="only the icia fitter has a fixed update matrix to adapt, not 'simultaneous'"):
+        AdaptiveUpdate(make_fitter("simultaneous", aam))

@@ -401,3 +401,48 @@ def test_with_detect_every_2_the_settled_tracker_runs_the_landmark_detector_ever
         skipped.append(fit.status == "tracked" and len(ran) == before)
     assert sum(skipped) >= 10
     assert not any(a and b for a, b in zip(skipped, skipped[1:]))  # never two frames in a row without it
+
+
+@pytest.mark.slow
+def test_track_method_aam_adapt_adapts_the_aam_update_matrix_and_only_then(tracked_video, tmp_path, monkeypatch):
+    from d3dmm.aam import make_fitter, save_aam
+    from d3dmm.cli.main import main
+    from d3dmm.track import aam_path
+    from d3dmm.track.aam_adapt import AdaptiveUpdate
+    from d3dmm.training.aam import build_aam, load_aam_images
+    from d3dmm.training.config import AAMConfig
+
+    root, fitter, check = tracked_video
+    images, shapes, identities = load_aam_images(root / "ds")
+    aam = build_aam(images, shapes, identities, AAMConfig(levels=2, reference_size=60.0, shape_components=8,
+                                                          appearance_components=8, cootes=False, fitter="icia"))
+    save_aam(aam, tmp_path / "a.npz")
+    made = []
+
+    class Recorded(aam_path.AAMTracker):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(aam_path, "AAMTracker", Recorded)
+    learned, learn = [], AdaptiveUpdate.learn
+    monkeypatch.setattr(AdaptiveUpdate, "learn", lambda self, *args: learned.append(1) or learn(self, *args))
+    command = ["track", str(root / "video" / "frames"), "--method", "aam", "--aam", str(tmp_path / "a.npz"),
+               "--fitter", str(root / "fitter.npz"), "--no-overlay"]
+    assert main(command + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(command + ["--out", str(tmp_path / "adapted"), "--adapt"]) == 0
+    plain, adapted = made
+    trained = make_fitter("icia", aam)._prepared
+    assert plain.adaptive is None
+    for l, prepared in plain.aam_fitter._prepared.items():  # without --adapt the trained update matrices
+        np.testing.assert_array_equal(prepared["sd_t"], trained[l]["sd_t"])
+    assert len(learned) >= 30 and adapted.adaptive.n_frames >= 1  # learned on the frames it fitted
+    said = json.loads((tmp_path / "adapted" / "track.json").read_text())["adaptation"]
+    assert said == {"frames": adapted.adaptive.n_frames, "samples": 20 * adapted.adaptive.n_frames,
+                    "features": {"0": aam.levels[0].shape.n_parameters, "1": aam.levels[1].shape.n_parameters}}
+    assert json.loads((tmp_path / "plain" / "track.json").read_text())["adaptation"] is None
+    for l, prepared in adapted.aam_fitter._prepared.items():
+        np.testing.assert_array_equal(prepared["sd_t"], adapted.adaptive.gradient_matrix(l).T)
+        assert not np.allclose(prepared["sd_t"], trained[l]["sd_t"])
+    rows = [(tmp_path / d / "track.csv").read_text().splitlines() for d in ("plain", "adapted")]
+    assert len(rows[0]) == len(rows[1]) == 71 and rows[0] != rows[1]

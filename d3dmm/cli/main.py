@@ -131,7 +131,8 @@ def _track_aam(args, source):
 
     aam = load_aam(args.aam)
     fitter = Fitter.load(args.fitter) if args.fitter else Fitter.default()
-    summary = track(source, args.out, AAMTracker(fitter, aam), focal_px=args.focal_px, overlay=not args.no_overlay)
+    summary = track(source, args.out, AAMTracker(fitter, aam, adapt=args.adapt), focal_px=args.focal_px,
+                    overlay=not args.no_overlay)
     print(json.dumps({k: summary[k] for k in ("frames", "lost_frames", "lost_ranges")}
                      | {"redetections": len(summary["redetections"])}))
     return 0
@@ -488,7 +489,9 @@ def build_parser():
     p.add_argument("--method", choices=("ours", "aam"), default="ours",
                    help="ours: the fitter's cascade (default); aam: an AAM from d3dmm aam (--aam)")
     p.add_argument("--aam", metavar="PATH", help="--method aam: the AAM file (68 iBUG points)")
-    p.add_argument("--adapt", action="store_true", help="adapt the cascade's last stage to the video as it runs")
+    p.add_argument("--adapt", action="store_true",
+                   help="adapt to the video as it runs: the cascade's last stage (--method aam: the AAM's update "
+                        "matrix)")
     p.add_argument("--raw", action="store_true", help="no temporal smoothing of the pose")
     p.add_argument("--focal-px", type=float, dest="focal_px", metavar="F",
                    help="the camera's focal length for the perspective pose, px (default the frame width)")

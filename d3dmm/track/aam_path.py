@@ -9,6 +9,14 @@ the model's mean landmarks onto the AAM's points and the perspective one ``cv2.s
 rises above ``ERROR_TIMES`` its running median on the converged frames (its own failure check: the
 AAM's objective is a fit-quality score the cascade has not), is re-detected from the face detector's
 box through the fitter's landmark detector.
+
+With ``adapt`` the fitter's gradient (update) matrix is adapted to the video
+(:mod:`d3dmm.track.aam_adapt`) on every fit that passes that check, about a centre shape: the
+fitter's landmark detector run in the box of the AAM's fitted points. The AAM's own points as the
+centre, as in the related text, teach it its own drift: on four synthetic videos (seeds 0-3, 200
+frames) the mean angle error was 21.0 degrees unadapted, 14.2 so and 7.6 about the detector's
+points, and the landmarks were within 0.1 of the face's size on 39, 27 and 75 % of the frames. When
+a tracked fit fails, the adaptation starts again from the trained matrices.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from collections import deque
 
 import numpy as np
 
+from d3dmm.fit.canonical import landmark_box
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.track.smoothing import PoseFilter
 from d3dmm.track.tracker import FrameFit, detected_box, redetector
@@ -39,9 +48,17 @@ class AAMTracker:
     smooth : PoseFilter, optional
     iterations : int
         The AAM fitter's at most per level.
+    adapt : bool
+        Adapt the fitter's update matrix to the video (:class:`d3dmm.track.aam_adapt.AdaptiveUpdate`;
+        the ``icia`` fitter only).
+    adapt_lam, adapt_pairs : float, int
+        Its ridge penalty and antithetic displacement pairs per frame.
+    seed : int
+        For the adaptation's displacements.
     """
 
-    def __init__(self, fitter, aam, method="icia", smooth=None, iterations=10, **options):
+    def __init__(self, fitter, aam, method="icia", smooth=None, iterations=10, adapt=False, adapt_lam=5.0,
+                 adapt_pairs=10, seed=0, **options):
         from d3dmm.aam.fitters import make_fitter
 
         if aam.n_points != 68:
@@ -62,6 +79,10 @@ class AAMTracker:
         self.errors = deque(maxlen=ERROR_WINDOW)
         self.identity = _NoIdentity()
         self.adaptive = None
+        if adapt:
+            from d3dmm.track.aam_adapt import AdaptiveUpdate
+
+            self.adaptive = AdaptiveUpdate(self.aam_fitter, lam=adapt_lam, pairs=adapt_pairs, seed=seed)
         self.n_shape = 0
 
     def _shape(self, alpha_std):
@@ -72,6 +93,12 @@ class AAMTracker:
         if self.previous is not None:
             fit = self._fit(index, image, self.previous.landmarks, "tracked")
         if fit is None:
+            if self.adaptive is not None and self.adaptive.n_frames:
+                # The failure may be the adapted matrix's (learned on an occluded frame, say): the
+                # re-detection starts from the trained one, the error's window anew (the adapted fits'
+                # errors are lower). On four synthetic videos: 36 lost frames each against 67 without.
+                self.adaptive.reset()
+                self.errors.clear()
             fit = self._redetect(index, image)
         if fit.status == "lost":
             self.previous = None
@@ -92,12 +119,24 @@ class AAMTracker:
         failed = result.diverged or (len(self.errors) >= 5 and error > ERROR_TIMES * float(np.median(self.errors)))
         if failed:
             return None
+        if self.adaptive is not None:
+            self._adapt(image, result.shape)
         self.errors.append(error)
         landmarks = np.asarray(result.shape, dtype=float)
         pose = fit_pose(self._points3d, landmarks[self._defined])
         fit = FrameFit(index, status, raw_pose=pose, alpha_std=np.zeros(0), landmarks=landmarks,
                        failure_probability=float(error))
         return fit
+
+    def _adapt(self, image, shape):
+        """Teach the update matrix this frame: about the landmark detector's points in the box of the
+        AAM's fitted ``shape`` (68, 2)."""
+        try:
+            centre = self.fitter.detector.detect(image, landmark_box(shape))
+            if np.all(np.isfinite(centre)):
+                self.adaptive.learn(image, centre)
+        except ValueError:  # a box or fitting frame at the image's edge too small to sample: not learned
+            pass
 
     def _redetect(self, index, image):
         f = self.fitter

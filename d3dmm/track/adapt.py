@@ -123,6 +123,10 @@ class AdaptiveStage:
         return AdaptiveStage(OutputSubset(self.base, keep), self.n_shape, self.n_landmarks, self.channels, keep=keep,
                              ridge=self.ridge)
 
+    def summary(self):
+        """What ``track.json`` says of the adaptation: its samples and feature count."""
+        return {"samples": self.ridge.n_samples_, "features": self.ridge.inverse_.shape[0]}
+
     def learn(self, x, target):
         """One frame's samples: features ``x (n, d)`` at starts near a confident fit and ``target (n, 6)``,
         the pose update that reaches it; the ridge learns what the trained stage misses."""

@@ -148,8 +148,7 @@ def summarise(records, tracker, camera, source):
             "size": list(source.size), "lost_frames": len(lost), "lost_ranges": _ranges(lost),
             "redetections": [r["frame"] for r in records if r["status"] == "redetected"],
             "identity": tracker.identity.state(), "camera_matrix": camera.tolist(),
-            "adaptation": None if tracker.adaptive is None else {"samples": tracker.adaptive.ridge.n_samples_,
-                                                                 "features": tracker.adaptive.ridge.inverse_.shape[0]},
+            "adaptation": None if tracker.adaptive is None else tracker.adaptive.summary(),
             "per_frame": records}
 
 
