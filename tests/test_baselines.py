@@ -61,7 +61,11 @@ def test_the_variable_projection_fit_reaches_the_joint_least_squares_minimum(sma
     x0 = np.concatenate([np.zeros(k), [start.log_scale], start.rotvec, [start.tx, start.ty]])
     ref = least_squares(residuals, x0, xtol=1e-14, ftol=1e-14, gtol=1e-14).x
     alpha, pose = landmark_linear_fit(m, lm2d, lam=lam, n_components=k, pose=start, iterations=30)
-    np.testing.assert_allclose(alpha[:k] / m.std[:k], ref[:k] / m.std[:k], atol=1e-5)
+    ours = np.concatenate([alpha[:k], [pose.log_scale], pose.rotvec, [pose.tx, pose.ty]])
+    # At least as low a cost as scipy's (which stops within about 1e-5 standard deviations of the
+    # minimum along its flattest direction, where it lands depending on its start's last digits).
+    assert np.sum(residuals(ours) ** 2) <= np.sum(residuals(ref) ** 2) * (1 + 1e-12)
+    np.testing.assert_allclose(alpha[:k] / m.std[:k], ref[:k] / m.std[:k], atol=5e-5)
     np.testing.assert_allclose(pose.project(m.landmarks(alpha)), WeakPerspectivePose(
         ref[k], ref[k + 1 : k + 4], ref[k + 4], ref[k + 5], 0.0).project(m.landmarks(np.r_[ref[:k]])), atol=1e-4)
     # The start's few steps land near it.

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import math
 import weakref
 from dataclasses import dataclass, replace
 
@@ -107,7 +106,7 @@ def _variable_projection(plan, target, prior, iterations, seed):
             picked = plan.table.pick(local, rot)
             mean[plan.rows] = plan.local_mean[picked]
             basis[plan.rows] = plan.local_basis[picked]
-        s = math.exp(log_s)
+        s = np.exp(log_s)
         a = np.matmul(rot[:2], basis).reshape(2 * n, k)  # d(image position)/d(alpha), (2L, k)
         a *= s
         b = (target - s * (mean @ rot[:2].T) - t).reshape(-1)
@@ -127,7 +126,7 @@ def _variable_projection(plan, target, prior, iterations, seed):
         # Pose parameters (log s, rotation vector, t), the rotation applied on the left.
         log_s, rot, t = state.x[0], state.rotation, state.x[4:6]
         alpha, a, factor = shape_at(log_s, rot, t)
-        s = math.exp(log_s)
+        s = np.exp(log_s)
         x = (mean + (flat_basis @ alpha).reshape(n, 3)) @ rot.T  # (L, 3), rotated shape
         r = (target - (s * x[:, :2] + t)).reshape(-1)
         j = projection_jacobian(x, s, rot, no_shape).reshape(-1, 6)
@@ -247,7 +246,7 @@ def cascade_start(model, landmarks, n_shape, kind="landmark_fit", sigma_mm=2.0, 
     plan = _plan(model, use, k, contour)
     target = landmarks[use]
     seed = pose_state(plan.mean, target, iterations=POSE_ITERATIONS)
-    lam = (sigma_mm * math.exp(seed.x[0])) ** 2
+    lam = (sigma_mm * np.exp(seed.x[0])) ** 2
     alpha, state = _variable_projection(plan, target, lam / model.variances[:k], iterations, seed)
     out[:k] = alpha / model.std[:k]
     t = state.x[4:6]

@@ -87,7 +87,7 @@ def pose_state(points3d, points2d, weights=None, iterations=4):
         # Parameters (log s, rotation vector, t), the rotation applied on the left (R <- exp(w) R).
         log_s, rot, t = state.x[0], state.rotation, state.x[4:6]
         x = points3d @ rot.T
-        scale = math.exp(log_s)
+        scale = np.exp(log_s)
         r = (points2d - scale * x[:, :2] - t).reshape(-1)
         j = projection_jacobian(x, scale, rot, basis).reshape(-1, 6)
         return Residuals(r * sw[:, 0], j * sw)  # square-root weights on both
