@@ -126,16 +126,21 @@ class FitResult:
             return [(self.alpha, self.pose)]
         return [(a, WeakPerspectivePose.from_vector(p)) for a, p in zip(self.history_alpha, self.history_pose)]
 
+    @cached_property
+    def renderer(self):
+        """The fitted mesh's :class:`d3dmm.render.renderer.MeshRenderer` in the photo's camera: x, y in
+        mm at the pose's own px/mm, so pixels match (built once: the depth map, the overlay and
+        the pictures share its ray-casting scene, most of a face-sized render's time)."""
+        from d3dmm.render.renderer import MeshRenderer
+
+        return MeshRenderer(self.vertices / self.pose.scale, self.triangles)
+
     def rendering(self, shape):
         """The fitted mesh rendered, shaded, into an image of ``shape`` (H, W): a
         :class:`d3dmm.render.renderer.Rendering`, made once per size (the depth map and the overlay share it)."""
-        from d3dmm.render.renderer import MeshRenderer
-
         key = tuple(int(v) for v in shape[:2])
         if key not in self._renderings:
-            # The mesh in the photo's camera: x, y in mm at the pose's own px/mm, so pixels match.
-            scale = self.pose.scale
-            self._renderings[key] = MeshRenderer(self.vertices / scale, self.triangles).render(*key, scale)
+            self._renderings[key] = self.renderer.render(*key, self.pose.scale)
         return self._renderings[key]
 
     def depth_image(self, shape):

@@ -11,8 +11,6 @@ underside, the neck or a whole-head model's ears. Mesh files keep every triangle
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 
 from d3dmm.render.renderer import Light, MeshRenderer
@@ -69,25 +67,10 @@ def render_in(result, region, zoom=1.0):
     x0, y0, x1, y1 = region
     scale = result.pose.scale
     # Image pixels to the renderer's mm at the pose's own px per mm, shifted to the region.
-    renderer = posed_renderer(result).moved([-x0 / scale, -y0 / scale, 0.0])
+    renderer = result.renderer.moved([-x0 / scale, -y0 / scale, 0.0])  # the fit's own scene
     albedo = np.broadcast_to(MESH_RGB, (len(result.vertices), 3))
     h, w = max(1, round(zoom * (y1 - y0))), max(1, round(zoom * (x1 - x0)))
     return renderer.render(h, w, scale * zoom, albedo=albedo, light=MESH_LIGHT)
-
-
-# Per fit, its mesh's renderer: a photo's pictures render each face two or three times.
-_POSED = weakref.WeakKeyDictionary()
-
-
-def posed_renderer(result):
-    """A :class:`~d3dmm.render.renderer.MeshRenderer` of the fitted mesh in image pixels over the
-    pose scale (mm at the pose's px per mm), built once per fit (for its ``vertices``)."""
-    vertices = result.vertices
-    cached = _POSED.get(result)
-    if cached is None or cached[0] is not vertices:
-        cached = (vertices, MeshRenderer(vertices / result.pose.scale, result.triangles))
-        _POSED[result] = cached
-    return cached[1]
 
 
 def outline_polygon(model, shape, rotation, xy, up):
