@@ -377,6 +377,11 @@ class InverseCompositional(AAMFitter):
         sd = _steepest_descent(level.frame.gradient(a0), _warp_jacobian(level, level.shape.full_basis))
         basis = level.basis
         sd -= basis @ (basis.T @ sd)
+        return self.update_of(sd)
+
+    @staticmethod
+    def update_of(sd):
+        """A level's prepared update from its gradient matrix ``sd`` (CP, K): ``sd^T`` and ``sd^T sd``."""
         return {"sd_t": np.ascontiguousarray(sd.T), "hessian": sd.T @ sd}
 
     def fit_level(self, level, prepared, features, shape, iterations, monitor, index):

@@ -128,7 +128,7 @@ class AdaptiveUpdate:
             ridge.partial_fit(*self.samples(level, frame.levels[l], params, sd, sigma))
             sd = sd + (ridge.coef_ / sigma[:, None]).T
             self.levels[l] = (sd, sigma)
-            self.fitter._prepared[l] = {"sd_t": np.ascontiguousarray(sd.T), "hessian": sd.T @ sd}
+            self.fitter._prepared[l] = self.fitter.update_of(sd)
         self.n_frames += 1
 
     def summary(self):
