@@ -94,7 +94,7 @@ class Cascade:
         residual[np.isnan(residual)] = 0.0  # nan_to_num's own checks cost as much as the rest here
         return np.concatenate([d.reshape(-1), residual.reshape(-1)])
 
-    def run_params(self, model, image, alpha_std, pose, initial_landmarks, constants=None):
+    def run_params(self, model, image, alpha_std, pose, initial_landmarks, constants=None, source=None):
         """Apply the stages; the canonical parameters after each, and the frame.
 
         Parameters
@@ -104,6 +104,11 @@ class Cascade:
         alpha_std : (n_shape,) float
         pose : WeakPerspectivePose, image pixels
         initial_landmarks : (L, 2) float, image pixels (NaN allowed)
+        constants : tuple, optional
+            :meth:`prepare`'s, when kept.
+        source : optional
+            The feature source of ``image`` in the frame of ``pose`` (:meth:`frame`,
+            :meth:`feature_image`), when the caller made it already; else it is made here.
 
         Returns
         -------
@@ -117,7 +122,7 @@ class Cascade:
                              f"({len(self.landmarks)}, 2), got {initial_landmarks.shape}")
         constants = constants or self.prepare(model)
         frame = self.frame(pose)
-        hog = self.feature_image(frame.warp(image))
+        hog = self.feature_image(frame.warp(image)) if source is None else source
         lm_c = frame.to_canonical(initial_landmarks)
         params = np.empty((len(self.stages) + 1, self.n_shape + 6))
         params[0] = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])

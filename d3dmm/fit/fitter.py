@@ -280,7 +280,7 @@ class Fitter:
         foreign = self.foreign_stages is not None and self.landmarker is not self.detector
         return cascade_joint(self, images, landmarks, stages=self.foreign_stages if foreign else None)
 
-    def fit_from(self, image, alpha, pose, landmarks=None):
+    def fit_from(self, image, alpha, pose, landmarks=None, source=None):
         """Fit from a previous estimate (a warm start: the last frame of a video, say).
 
         Parameters
@@ -293,6 +293,10 @@ class Fitter:
         landmarks : (68, 2) float, optional
             The landmarks the start stands for (the residual features' anchor); default the
             start's own projected landmarks.
+        source : optional
+            The cascade's feature source of ``image`` in the frame of ``pose``
+            (``cascade.feature_image(cascade.frame(pose).warp(image))``), when the caller keeps it
+            (a tracker that samples the frame again to adapt); else it is made here.
 
         Returns
         -------
@@ -313,7 +317,7 @@ class Fitter:
             landmarks = projected
         else:
             landmarks = _on_image(check_landmarks(landmarks, infinite=_INFINITE_LANDMARKS), image, "landmarks")
-        return self._run(image, start, pose, landmarks)
+        return self._run(image, start, pose, landmarks, source=source)
 
     def _projected_landmarks(self, alpha, pose):
         """(68, 2) px: the model's landmark vertices for ``alpha`` (mm) projected by ``pose`` (NaN where it
@@ -326,7 +330,7 @@ class Fitter:
         out[sub.indices] = pose.project(sub.shape(alpha))
         return out
 
-    def _run(self, image, alpha_std, pose, landmarks, started=False):
+    def _run(self, image, alpha_std, pose, landmarks, started=False, source=None):
         """The cascade from ``alpha_std``, ``pose``; ``started``: that is the start from ``landmarks``
         (initial_estimate), whose stages ``foreign_stages`` limits when the landmarker is not the
         fitter's own (a warm start, fit_from, runs every stage)."""
@@ -338,7 +342,8 @@ class Fitter:
             params = np.concatenate([alpha_std, to_canonical_pose(pose, frame).vector])[None]
         else:
             # The cascade samples its own landmarks (the model's defined ones), in its order.
-            params, frame = c.run_params(self.model, image, alpha_std, pose, landmarks[c.landmarks], self._constants)
+            params, frame = c.run_params(self.model, image, alpha_std, pose, landmarks[c.landmarks], self._constants,
+                                         source)
         alpha_std, history_pose = c.to_image(params, frame)
         history_alpha = np.zeros((len(params), self.model.n_components))
         history_alpha[:, : c.n_shape] = alpha_std * self.model.std[: c.n_shape]

@@ -22,14 +22,14 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from d3dmm.core.contour import CandidateTable, contour_candidates
 from d3dmm.core.landmarks import JAW
 from d3dmm.fit.canonical import box_frame, landmark_box
-from d3dmm.fit.cascade import Cascade, to_canonical_pose
+from d3dmm.fit.cascade import to_canonical_pose
 from d3dmm.fit.posefit import fit_pose
 from d3dmm.optim import descent
 from d3dmm.track.adapt import AdaptiveStage
@@ -75,19 +75,6 @@ class FrameFit:
     features: np.ndarray | None = None
     settled: bool = False
     detector_steps: list | None = None
-
-
-@dataclass(eq=False)
-class SourceKeepingCascade(Cascade):
-    """A cascade that keeps the feature source of the last canonical image it sampled
-    (``last_source``): the online adaptation samples a frame's canonical image again right after
-    its fit, and binning it anew cost 0.3-0.4 ms of an adapted frame's 4-5 ms."""
-
-    last_source: object = field(default=None, repr=False)
-
-    def feature_image(self, canonical, compact=False):
-        self.last_source = super().feature_image(canonical, compact)
-        return self.last_source
 
 
 def stage_steps(estimates, size):
@@ -190,13 +177,12 @@ class Tracker:
         self._fitter = fitter
         if adapt:
             self.adaptive = AdaptiveStage(c.stages[-1], c.n_shape, len(c.landmarks), c.features.channels)
-            self._fitter = self._with_stages(fitter, [*c.stages[:-1], self.adaptive], keep_source=True)
+            self._fitter = self._with_stages(fitter, [*c.stages[:-1], self.adaptive])
         keep = np.zeros(c.n_shape + 6, bool)
         keep[c.n_shape:] = True
         # Pose-only stages computing their 6 pose columns alone (OutputSubset), adaptive ones masked.
         self._pose_only = self._with_stages(self._fitter, [s.masked(keep) if isinstance(s, AdaptiveStage) else
-                                                           OutputSubset(s, keep) for s in self._fitter.cascade.stages],
-                                            keep_source=adapt)
+                                                           OutputSubset(s, keep) for s in self._fitter.cascade.stages])
         self._rng = np.random.default_rng(seed)
         self.adapt_samples = int(adapt_samples)
         self.previous = None  # the last FrameFit that found the face
@@ -204,15 +190,9 @@ class Tracker:
         self._settled_shape = None
 
     @staticmethod
-    def _with_stages(fitter, stages, keep_source=False):
-        """A shallow copy of ``fitter`` whose cascade has ``stages`` (a :class:`SourceKeepingCascade`
-        with ``keep_source``)."""
+    def _with_stages(fitter, stages):
         out = copy.copy(fitter)
-        if keep_source:
-            parts = {f.name: getattr(fitter.cascade, f.name) for f in fields(Cascade)}
-            out.cascade = SourceKeepingCascade(**{**parts, "stages": list(stages)})
-        else:
-            out.cascade = replace(fitter.cascade, stages=list(stages))
+        out.cascade = replace(fitter.cascade, stages=list(stages))
         return out
 
     # -- per frame -------------------------------------------------------------
@@ -311,9 +291,11 @@ class Tracker:
         else:
             alpha_std, pose = f.initial_estimate(landmarks)
             ran = self._fitter
-        if isinstance(ran.cascade, SourceKeepingCascade):
-            ran.cascade.last_source = None  # none but this fit's
-        result = ran.fit_from(image, alpha_std * std, pose, landmarks)
+        source = None
+        if self.adaptive is not None:  # made here, so that the adaptation samples this canonical image again
+            c = ran.cascade
+            source = c.feature_image(c.frame(pose).warp(image))
+        result = ran.fit_from(image, alpha_std * std, pose, landmarks, source=source)
         alpha_std = result.alpha[: self.n_shape] / std
         landmarks = result.initial_landmarks
         fitted = np.full((68, 2), np.nan)
@@ -324,8 +306,7 @@ class Tracker:
         if self.check is not None:
             fit.failure_probability = float(self.check.probability(features))
         fit._result = result
-        # The canonical image's feature source the fit sampled, where the cascade keeps it (adaptation).
-        fit._source = getattr(ran.cascade, "last_source", None)
+        fit._source = source  # the canonical image's feature source the fit sampled (adaptation only)
         return fit
 
     def _outline_points(self, alpha_std):
