@@ -126,6 +126,12 @@ class FitResult:
             return [(self.alpha, self.pose)]
         return [(a, WeakPerspectivePose.from_vector(p)) for a, p in zip(self.history_alpha, self.history_pose)]
 
+    def __getstate__(self):
+        # The renderer's open3d scene does not pickle (joblib sends results to workers): made again on use.
+        state = self.__dict__.copy()
+        state.pop("renderer", None)
+        return state
+
     @cached_property
     def renderer(self):
         """The fitted mesh's :class:`d3dmm.render.renderer.MeshRenderer` in the photo's camera: x, y in
